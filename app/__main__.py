@@ -1,0 +1,3 @@
+from fringescan.cli import main
+
+raise SystemExit(main())

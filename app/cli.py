@@ -1,0 +1,51 @@
+"""The `fringescan` command: one subcommand per module in fringescan.commands."""
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+# Each module defines `add_parser(subparsers)` and `run(args) -> int`; imported lazily so that
+# `fringescan simulate` does not pay for Rerun or harvesters.
+COMMANDS = {
+    "simulate": "Render a simulated rig scanning a scene into a session folder.",
+    "reconstruct": "Reconstruct every frame of a session into point clouds (and meshes).",
+    "scan": "Live scan: drive projector and cameras, stream 3D to Rerun.",
+    "replay": "Stream a recorded session through the live pipeline and viewer.",
+    "calibrate": "Calibrate the stereo pair and the projector response.",
+    "bench": "Measure speed and memory; prints figures.",
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="fringescan", description=__doc__)
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, help_text in COMMANDS.items():
+        module = _load(name)
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        module.add_parser(p)
+        p.set_defaults(_run=module.run)
+    return parser
+
+
+def _load(name: str):
+    return importlib.import_module(f"fringescan.commands.{name}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return int(args._run(args) or 0)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except (OSError, ValueError) as exc:  # user-facing faults: say what went wrong, no traceback
+        if args.verbose:
+            raise
+        print(f"fringescan {args.command}: error: {exc}", file=sys.stderr)
+        return 2
