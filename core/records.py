@@ -71,3 +71,16 @@ class PointCloud:
     @staticmethod
     def empty() -> "PointCloud":
         return PointCloud(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8))
+
+
+@dataclass(frozen=True, eq=False)
+class DenseMaps:
+    """One camera's dense reconstruction, organised on that camera's rectified image grid.
+
+    xyz : (H, W, 3) float32 mm in the world (left camera) frame, NaN where invalid.
+    texture : (H, W, 3) uint8 RGB from the white image.  valid : (H, W) bool.
+    """
+
+    xyz: np.ndarray
+    texture: np.ndarray
+    valid: np.ndarray

@@ -1,0 +1,176 @@
+"""Every Rerun call of fringescan lives here (live scan, replay, calibration).
+
+Entity layout (world frame = left camera frame, mm, ``rr.ViewCoordinates.RDF``)::
+
+    world                    static: view coordinates RDF
+    world/cloud              per frame: the fused point cloud (Points3D)
+    world/left, world/right  static: camera pose (Transform3D) and intrinsics (Pinhole)
+    world/left/image         per frame: that camera's white image (texture)
+    timings/<stage>          per frame: stage durations, ms (Scalars)
+    counters/<name>          per frame: drop and discard counters (Scalars)
+    log                      warnings and errors (TextLog)
+
+Each frame sets its timelines first: ``frame`` (sequence = frame index) and ``capture_time``
+(duration since the scan started).
+
+Where to send the data follows ``rr.script_add_args``: ``--save FILE.rrd`` writes a file,
+``--connect`` / ``--url URL`` stream to a running viewer, ``--serve`` serves gRPC, ``--stdout``
+pipes, ``--headless`` spawns no viewer. With no flag: spawn a native viewer where there is a
+display (``DISPLAY`` or ``WAYLAND_DISPLAY`` set); else serve gRPC on this machine (the URL is
+printed) so a viewer elsewhere can connect (``rerun URL``).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:
+    import rerun as rr
+
+    from fringescan.core.records import PointCloud
+    from fringescan.core.rig import Rig
+
+APPLICATION_ID = "fringescan"
+CAMERAS = ("left", "right")
+
+
+def add_viewer_args(parser: argparse.ArgumentParser) -> None:
+    """Add the Rerun sink options (``rr.script_add_args`` conventions) to ``parser``."""
+    import rerun as rr
+
+    rr.script_add_args(parser)
+
+
+def has_display() -> bool:
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def blueprint():
+    """3D view beside both camera images; stage timings and drop counters below."""
+    import rerun.blueprint as rrb
+
+    return rrb.Blueprint(
+        rrb.Vertical(
+            rrb.Horizontal(
+                rrb.Spatial3DView(name="3D", origin="world", contents=["world/**"]),
+                rrb.Vertical(
+                    rrb.Spatial2DView(name="left camera", origin="world/left"),
+                    rrb.Spatial2DView(name="right camera", origin="world/right"),
+                ),
+                column_shares=[3, 1],
+            ),
+            rrb.Horizontal(
+                rrb.TimeSeriesView(name="stage timings (ms)", origin="timings"),
+                rrb.TimeSeriesView(name="drops and discards", origin="counters"),
+                rrb.TextLogView(name="log", origin="log"),
+            ),
+            row_shares=[3, 1],
+        ),
+        collapse_panels=True,
+    )
+
+
+def open_recording(args: argparse.Namespace, *, application_id: str = APPLICATION_ID,
+                   recording_id: str | None = None) -> "rr.RecordingStream":
+    """A RecordingStream connected to the sink the options ask for (see module docstring)."""
+    import rerun as rr
+
+    rec = rr.RecordingStream(application_id, recording_id=recording_id)
+    bp = blueprint()
+    save = getattr(args, "save", None)
+    if getattr(args, "stdout", False):
+        rec.stdout(default_blueprint=bp)
+    elif getattr(args, "serve", False):
+        url = rec.serve_grpc(default_blueprint=bp)
+        print(f"rerun: serving gRPC at {url} (open it with `rerun {url}`)", file=sys.stderr)
+    elif getattr(args, "connect", False) or getattr(args, "url", None):
+        rec.connect_grpc(getattr(args, "url", None), default_blueprint=bp)
+    elif save is not None:
+        parent = os.path.dirname(os.path.abspath(save))
+        if not os.path.isdir(parent):
+            raise ValueError(f"--save {save}: folder {parent} does not exist")
+        rec.save(save, default_blueprint=bp)
+    elif not getattr(args, "headless", False) and has_display():
+        rec.spawn(default_blueprint=bp)
+    else:
+        url = rec.serve_grpc(default_blueprint=bp)
+        print(f"rerun: no display; serving gRPC at {url} (open it with `rerun {url}`)",
+              file=sys.stderr)
+    return rec
+
+
+def close_recording(rec: "rr.RecordingStream", *, timeout_s: float = 1.0) -> None:
+    """Flush what is buffered (bounded by ``timeout_s``) and close the sink."""
+    try:
+        rec.flush(timeout_sec=timeout_s)
+    finally:
+        rec.disconnect()
+
+
+def log_rig(rec: "rr.RecordingStream", rig: "Rig") -> None:
+    """Static: coordinates (RDF) and both cameras' pose and intrinsics."""
+    import rerun as rr
+
+    rec.log("world", rr.ViewCoordinates.RDF, static=True)
+    # X_right = R X_left + T, so the right camera's pose in the world is (R^T, -R^T T).
+    poses = {"left": (np.eye(3), np.zeros(3)), "right": (rig.R.T, -rig.R.T @ rig.T)}
+    for name in CAMERAS:
+        cam = getattr(rig, name)
+        rot, trans = poses[name]
+        rec.log(f"world/{name}", rr.Transform3D(translation=trans, mat3x3=rot), static=True)
+        rec.log(f"world/{name}", rr.Pinhole(image_from_camera=cam.K, resolution=list(cam.size),
+                                           camera_xyz=rr.ViewCoordinates.RDF,
+                                           image_plane_distance=100.0), static=True)
+
+
+def set_frame_time(rec: "rr.RecordingStream", index: int, capture_time_s: float | None = None) -> None:
+    """Set this frame's timelines; call first for every frame."""
+    rec.set_time("frame", sequence=int(index))
+    if capture_time_s is not None:
+        rec.set_time("capture_time", duration=float(capture_time_s))
+
+
+def log_images(rec: "rr.RecordingStream", images: dict[str, np.ndarray]) -> None:
+    """Per frame: each camera's white image, (H, W) or (H, W, 3) uint8/uint16."""
+    import rerun as rr
+
+    for name, img in images.items():
+        if img.dtype == np.uint16:  # the viewer shows 8 bits; keep the image light on the wire
+            img = (img >> 8).astype(np.uint8)
+        rec.log(f"world/{name}/image", rr.Image(img))
+
+
+def log_cloud(rec: "rr.RecordingStream", cloud: "PointCloud", *, radius_mm: float = 0.4) -> None:
+    """Per frame: the fused cloud, points in mm in the world frame, RGB colours."""
+    import rerun as rr
+
+    rec.log("world/cloud", rr.Points3D(cloud.points, colors=cloud.colors, radii=radius_mm))
+
+
+def log_timings(rec: "rr.RecordingStream", timings_ms: dict[str, float]) -> None:
+    """Per frame: one scalar per stage, ms."""
+    import rerun as rr
+
+    for stage, value in timings_ms.items():
+        rec.log(f"timings/{stage}", rr.Scalars(float(value)))
+
+
+def log_counters(rec: "rr.RecordingStream", counters: dict[str, int]) -> None:
+    """Per frame: running totals of drops and discards."""
+    import rerun as rr
+
+    for name, value in counters.items():
+        rec.log(f"counters/{name}", rr.Scalars(float(value)))
+
+
+def log_message(rec: "rr.RecordingStream", text: str, *, level: str = "WARN") -> None:
+    import rerun as rr
+
+    rec.log("log", rr.TextLog(text, level=level))
+
+
+# ---- calibration (appended by the calibration engineer below this line) ----

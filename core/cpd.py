@@ -1,0 +1,277 @@
+"""Coherent Point Drift (Myronenko & Song 2010): rigid, then non-rigid, registration of 3D point sets.
+
+The source set ``Y`` (M points) holds the centroids of a Gaussian mixture that moves coherently towards the
+data set ``X`` (N points); EM alternates soft correspondences (E-step) and the motion (M-step).
+
+Two approximations make it fit a live scanner's budget, both chosen so that the result is a smooth
+displacement field defined everywhere in space (so it can be applied to every point of a 150k-point
+cloud after fitting on a few thousand):
+
+* E-step on a k-d tree: each data point only sees its ``k`` nearest moved centroids (the Gaussian of a
+  farther centroid is negligible once sigma has shrunk to the scale of the motion).
+* Low-rank kernel: the displacement is spanned by Gaussian kernels centred on ``L`` landmarks chosen by
+  farthest-point sampling (a Nystrom restriction of CPD's ``G W``), so the M-step is an ``L x L`` solve.
+
+Units are millimetres throughout (no normalisation of the point sets), so ``beta_mm`` is the width of the
+motion field's kernel in mm.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+
+@dataclass(frozen=True)
+class CPDOptions:
+    """Parameters of :func:`register`.
+
+    beta_mm : width of the Gaussian kernel of the displacement field (smoothness scale of the motion), mm.
+    lam : coherence weight (CPD's lambda); larger is stiffer.
+    outlier_weight : CPD's ``w`` in [0, 1), the share of data points explained by a uniform outlier term.
+    rigid_iterations, nonrigid_iterations : EM iteration caps of the two stages.
+    tol_mm : stop when no centroid moved more than this in one iteration, mm.
+    neighbours : centroids per data point in the k-d tree E-step.
+    landmarks : rank of the displacement field (number of kernel centres).
+    max_motion_mm : cap on the initial sigma (the largest motion the registration is expected to absorb).
+    min_sigma_mm : floor on sigma, so identical sets do not collapse the mixture.
+    workers : threads for k-d tree queries (-1: all cores).
+    """
+
+    beta_mm: float = 30.0
+    lam: float = 1.0
+    outlier_weight: float = 0.1
+    rigid_iterations: int = 30
+    nonrigid_iterations: int = 40
+    tol_mm: float = 2e-3
+    neighbours: int = 12
+    landmarks: int = 150
+    max_motion_mm: float = 15.0
+    min_sigma_mm: float = 0.05
+    workers: int = -1
+
+    def __post_init__(self) -> None:
+        for name in ("beta_mm", "max_motion_mm", "min_sigma_mm", "tol_mm"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"CPDOptions.{name} must be > 0, got {getattr(self, name)}")
+        if self.lam < 0:
+            raise ValueError(f"CPDOptions.lam must be >= 0, got {self.lam}")
+        if not 0 <= self.outlier_weight < 1:
+            raise ValueError(f"CPDOptions.outlier_weight must be in [0, 1), got {self.outlier_weight}")
+        for name in ("neighbours", "landmarks"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"CPDOptions.{name} must be >= 1, got {getattr(self, name)}")
+        if self.rigid_iterations < 0 or self.nonrigid_iterations < 0:
+            raise ValueError("CPDOptions iteration counts must be >= 0")
+
+
+@dataclass(frozen=True, eq=False)
+class DisplacementField:
+    """Smooth motion ``f(p) = q + G(q, centres) @ coeffs`` with ``q = R @ p + t``.
+
+    R : (3, 3) float64 rotation; t : (3,) float64 mm; centres : (L, 3) float64 mm (in the rigidly moved
+    frame); coeffs : (L, 3) float64 mm; beta_mm : kernel width.
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    centres: np.ndarray
+    coeffs: np.ndarray
+    beta_mm: float
+
+    @staticmethod
+    def identity() -> "DisplacementField":
+        return DisplacementField(np.eye(3), np.zeros(3), np.zeros((0, 3)), np.zeros((0, 3)), 1.0)
+
+    def __call__(self, points: np.ndarray, chunk: int = 32768) -> np.ndarray:
+        """Move ``points`` ((N, 3) float, mm); returns (N, 3) float32 mm."""
+        points = np.asarray(points)
+        if points.ndim != 2 or points.shape[1] != 3:
+            raise ValueError(f"points must be (N, 3), got {points.shape}")
+        out = np.empty(points.shape, np.float32)
+        R = self.R.astype(np.float32)
+        t = self.t.astype(np.float32)
+        centres = self.centres.astype(np.float32)
+        coeffs = self.coeffs.astype(np.float32)
+        c2 = np.einsum("ij,ij->i", centres, centres)
+        inv = np.float32(-0.5 / self.beta_mm**2)
+        for s in range(0, len(points), chunk):
+            q = points[s:s + chunk].astype(np.float32) @ R.T + t
+            if len(centres):
+                d2 = np.einsum("ij,ij->i", q, q)[:, None] + c2[None, :] - 2.0 * (q @ centres.T)
+                np.maximum(d2, 0, out=d2)
+                q += np.exp(d2 * inv) @ coeffs
+            out[s:s + chunk] = q
+        return out
+
+
+@dataclass(frozen=True, eq=False)
+class CPDResult:
+    """Outcome of :func:`register`.
+
+    field : the fitted motion, applicable to any point near the source.
+    moved : (M, 3) float64, source points after the motion, mm.
+    sigma_mm : final mixture standard deviation, mm.
+    iterations : EM iterations run (both stages).
+    inlier_fraction : share of moved source points whose nearest data point is within ``gate_mm``.
+    median_residual_mm : median distance from a moved source point to its nearest data point, mm.
+    """
+
+    field: DisplacementField
+    moved: np.ndarray
+    sigma_mm: float
+    iterations: int
+    inlier_fraction: float
+    median_residual_mm: float
+
+
+def _check_points(name: str, a: np.ndarray) -> np.ndarray:
+    a = np.asarray(a, dtype=np.float64)
+    if a.ndim != 2 or a.shape[1] != 3:
+        raise ValueError(f"{name} must be (N, 3), got shape {a.shape}")
+    if len(a) < 4:
+        raise ValueError(f"{name} needs at least 4 points, got {len(a)}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} holds NaN or infinite values")
+    return a
+
+
+def farthest_point_sample(points: np.ndarray, count: int, seed: int = 0) -> np.ndarray:
+    """Indices of ``count`` points spread evenly over ``points`` ((N, 3)); greedy farthest-point order."""
+    n = len(points)
+    count = min(count, n)
+    rng = np.random.default_rng(seed)
+    idx = np.empty(count, np.int64)
+    idx[0] = rng.integers(n)
+    d2 = np.sum((points - points[idx[0]]) ** 2, axis=1)
+    for k in range(1, count):
+        idx[k] = int(np.argmax(d2))
+        np.minimum(d2, np.sum((points - points[idx[k]]) ** 2, axis=1), out=d2)
+    return idx
+
+
+class _EStep:
+    """Truncated E-step: posterior of each data point over its k nearest moved centroids."""
+
+    def __init__(self, X: np.ndarray, M: int, options: CPDOptions):
+        self.X = X
+        self.N = len(X)
+        self.M = M
+        self.k = min(options.neighbours, M)
+        self.w = options.outlier_weight
+        self.workers = options.workers
+        self.x2 = np.einsum("ij,ij->i", X, X)
+
+    def __call__(self, T: np.ndarray, sigma2: float):
+        d, idx = cKDTree(T).query(self.X, k=self.k, workers=self.workers)
+        if self.k == 1:
+            d, idx = d[:, None], idx[:, None]
+        g = np.exp(-(d * d) / (2.0 * sigma2))
+        c = (2.0 * np.pi * sigma2) ** 1.5 * self.w / (1.0 - self.w) * self.M / self.N
+        P = g / (g.sum(axis=1, keepdims=True) + c)                 # (N, k)
+        flat = idx.ravel()
+        P1 = np.bincount(flat, P.ravel(), minlength=self.M)         # (M,) sum over data
+        Pt1 = P.sum(axis=1)                                        # (N,) sum over centroids
+        PX = np.stack([np.bincount(flat, (P * self.X[:, j:j + 1]).ravel(), minlength=self.M)
+                       for j in range(3)], axis=1)                  # (M, 3)
+        return P1, Pt1, PX
+
+
+def _initial_sigma2(X: np.ndarray, Y: np.ndarray, options: CPDOptions) -> float:
+    # CPD's usual start (mean squared distance over all pairs), capped: frames of a live scan are close.
+    full = (len(Y) * np.sum(X * X) + len(X) * np.sum(Y * Y) - 2 * np.sum(X.sum(0) * Y.sum(0))) / (
+        3.0 * len(X) * len(Y))
+    return float(min(max(full, options.min_sigma_mm**2), options.max_motion_mm**2))
+
+
+def _sigma2(estep: _EStep, Pt1, P1, PX, T) -> float:
+    Np = max(float(P1.sum()), 1e-12)
+    val = (float(Pt1 @ estep.x2) - 2.0 * float(np.sum(PX * T)) + float(P1 @ np.einsum("ij,ij->i", T, T)))
+    return val / (3.0 * Np)
+
+
+def register(source: np.ndarray, target: np.ndarray, options: CPDOptions | None = None,
+             gate_mm: float = 1.0) -> CPDResult:
+    """Register ``source`` onto ``target``: rigid CPD, then non-rigid CPD with a low-rank kernel.
+
+    Parameters
+    ----------
+    source : (M, 3) float ndarray, mm — the point set that moves (mixture centroids).
+    target : (N, 3) float ndarray, mm — the data.
+    options : CPDOptions, optional.
+    gate_mm : distance under which a moved source point counts as an inlier in the returned statistics.
+
+    Returns
+    -------
+    CPDResult; ``result.field`` applies the motion to any (P, 3) points (e.g. the full cloud).
+    """
+    options = options or CPDOptions()
+    Y = _check_points("source", source)
+    X = _check_points("target", target)
+    if not gate_mm > 0:
+        raise ValueError(f"gate_mm must be > 0, got {gate_mm}")
+    M = len(Y)
+    estep = _EStep(X, M, options)
+    floor2 = options.min_sigma_mm**2
+    sigma2 = _initial_sigma2(X, Y, options)
+    iterations = 0
+
+    # Rigid stage (Myronenko & Song 2010, Fig. 2, without scaling: both sets are in mm).
+    R = np.eye(3)
+    t = np.zeros(3)
+    T = Y.copy()
+    for _ in range(options.rigid_iterations):
+        P1, Pt1, PX = estep(T, sigma2)
+        Np = float(P1.sum())
+        if Np < 1e-9:
+            break
+        mu_x = (Pt1 @ X) / Np
+        mu_y = (P1 @ Y) / Np
+        A = (PX - np.outer(P1, mu_x)).T @ (Y - mu_y)                # X^ T P^T Y^
+        U, _, Vt = np.linalg.svd(A)
+        C = np.diag([1.0, 1.0, np.linalg.det(U @ Vt)])
+        R = U @ C @ Vt
+        t = mu_x - R @ mu_y
+        T_new = Y @ R.T + t
+        step = float(np.max(np.abs(T_new - T)))
+        T = T_new
+        sigma2 = max(_sigma2(estep, Pt1, P1, PX, T), floor2)
+        iterations += 1
+        if step < options.tol_mm:
+            break
+
+    # Non-rigid stage around the rigid pose: T = Y0 + C a, C = G(Y0, landmarks).
+    Y0 = T.copy()
+    centres = Y0[farthest_point_sample(Y0, options.landmarks)]
+    inv2b = -0.5 / options.beta_mm**2
+
+    def kernel(a, b):
+        d2 = np.sum(a * a, 1)[:, None] + np.sum(b * b, 1)[None, :] - 2.0 * (a @ b.T)
+        return np.exp(np.maximum(d2, 0.0) * inv2b)
+
+    Cm = kernel(Y0, centres)                                        # (M, L)
+    Gll = kernel(centres, centres) + 1e-8 * np.eye(len(centres))
+    coeffs = np.zeros((len(centres), 3))
+    # the rigid stage's sigma is dominated by the unmodelled non-rigid motion: restart from it
+    for _ in range(options.nonrigid_iterations):
+        P1, Pt1, PX = estep(T, sigma2)
+        lhs = (Cm * P1[:, None]).T @ Cm + options.lam * sigma2 * Gll
+        rhs = Cm.T @ (PX - P1[:, None] * Y0)
+        try:
+            coeffs = np.linalg.solve(lhs, rhs)
+        except np.linalg.LinAlgError:
+            coeffs = np.linalg.lstsq(lhs, rhs, rcond=None)[0]
+        T_new = Y0 + Cm @ coeffs
+        step = float(np.max(np.abs(T_new - T)))
+        T = T_new
+        sigma2 = max(_sigma2(estep, Pt1, P1, PX, T), floor2)
+        iterations += 1
+        if step < options.tol_mm:
+            break
+
+    field = DisplacementField(R, t, centres, coeffs, options.beta_mm)
+    nn, _ = cKDTree(X).query(T, k=1, workers=options.workers)
+    return CPDResult(field=field, moved=T, sigma_mm=float(np.sqrt(sigma2)), iterations=iterations,
+                     inlier_fraction=float(np.mean(nn < gate_mm)),
+                     median_residual_mm=float(np.median(nn)))

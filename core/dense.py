@@ -1,0 +1,347 @@
+"""Dense intra-fringe reconstruction: phase inside each half-period, matched across the stereo pair.
+
+Between two successive change-overs on a row the phase runs monotonically over [0, pi].  Only
+``sin(phi)`` is measured, ill-conditioned at the fringe peak (``d phi = d s / cos phi``), so each
+half-period takes its phase from the arcsin on its two flanks and bridges the peak zone by linear
+interpolation between the flanks, anchored at the two crossings; a weighted isotonic fit keeps it
+monotonic.  The change-overs matched by the sparse stage give every half-period its counterpart in
+the other camera, so a pixel's phase finds its sub-pixel partner there and the 180 mm stereo
+baseline, not the short camera-projector triangle, gives its depth.  A weighted local-plane
+regression of the disparity (edge-aware) then averages the remaining noise.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from .fringes import Crossings
+
+HALF_PI = np.pi / 2
+
+
+@dataclass(frozen=True)
+class DenseOptions:
+    """Options of the dense stage.
+
+    peak_sine : |sin(phi)| above which the arcsin is not trusted (peak zone, bridged by interpolation).
+    max_gap_factor : a half-period longer than this many times the row's median is not one fringe.
+    smooth_radius_px : (rows, cols) half-size of the disparity regression window; (0, 0) disables it.
+    edge_px : neighbours whose disparity differs more than this from the pixel's are other surfaces.
+    min_weight : weights below this fraction of full confidence are clipped to it.
+    """
+
+    peak_sine: float = 0.9
+    max_gap_factor: float = 2.5
+    smooth_radius_px: tuple[int, int] = (4, 3)
+    edge_px: float = 1.5
+    min_weight: float = 0.1
+
+    def __post_init__(self) -> None:
+        if not 0 < self.peak_sine <= 1:
+            raise ValueError(f"DenseOptions.peak_sine must be in (0, 1], got {self.peak_sine}")
+        if not self.max_gap_factor > 1:
+            raise ValueError(f"DenseOptions.max_gap_factor must be > 1, got {self.max_gap_factor}")
+        if len(self.smooth_radius_px) != 2 or min(self.smooth_radius_px) < 0:
+            raise ValueError(f"DenseOptions.smooth_radius_px must be two values >= 0, got {self.smooth_radius_px}")
+        if not self.edge_px > 0:
+            raise ValueError(f"DenseOptions.edge_px must be > 0, got {self.edge_px}")
+
+
+@dataclass(frozen=True, eq=False)
+class HalfPeriodPhase:
+    """Unfolded phase of one view.
+
+    psi : (H, W) float32 in [0, pi], phase inside the half-period (0 at its first crossing), NaN outside.
+    segment : (H, W) int64, index of the crossing opening the pixel's half-period, -1 outside.
+    weight : (H, W) float32 in (0, 1], confidence of psi (about 1 / its variance, relative).
+    """
+
+    psi: np.ndarray
+    segment: np.ndarray
+    weight: np.ndarray
+
+
+@numba.njit(cache=True)
+def _pava(v, w):
+    # weighted isotonic (non-decreasing) regression, pool-adjacent-violators, in place
+    n = v.size
+    val = np.empty(n)
+    wt = np.empty(n)
+    cnt = np.empty(n, np.int64)
+    k = 0
+    for i in range(n):
+        val[k] = v[i]
+        wt[k] = w[i]
+        cnt[k] = 1
+        while k > 0 and val[k - 1] > val[k]:
+            tw = wt[k - 1] + wt[k]
+            val[k - 1] = (val[k - 1] * wt[k - 1] + val[k] * wt[k]) / tw
+            wt[k - 1] = tw
+            cnt[k - 1] += cnt[k]
+            k -= 1
+        k += 1
+    i = 0
+    for b in range(k):
+        for _ in range(cnt[b]):
+            v[i] = val[b]
+            i += 1
+
+
+@numba.njit(cache=True)
+def _phase_kernel(sine, x, pol, rs, peak, gap_factor, min_w, psi, seg, wgt):
+    h, w = sine.shape
+    gaps = np.empty(w, np.float64)
+    for y in range(h):
+        a0, a1 = rs[y], rs[y + 1]
+        if a1 - a0 < 2:
+            continue
+        ng = 0
+        for a in range(a0, a1 - 1):
+            gaps[ng] = x[a + 1] - x[a]
+            ng += 1
+        med = np.median(gaps[:ng])
+        for a in range(a0, a1 - 1):
+            xa = x[a]
+            xb = x[a + 1]
+            if pol[a] == pol[a + 1] or xb - xa > gap_factor * med or xb - xa < 1.0:
+                continue
+            lobe = 1.0 if pol[a] > 0 else -1.0
+            p0 = int(np.ceil(xa))
+            p1 = int(np.floor(xb))
+            if p1 >= w:
+                p1 = w - 1
+            if p1 < p0:
+                continue
+            n = p1 - p0 + 1
+            s = np.empty(n)
+            for i in range(n):
+                s[i] = min(max(lobe * sine[y, p0 + i], 0.0), 1.0)
+            # the peak: the pixel of highest |sin|, split in the middle if the top is flat
+            imax = 0
+            for i in range(1, n):
+                if s[i] > s[imax]:
+                    imax = i
+            jmax = imax
+            while jmax + 1 < n and s[jmax + 1] >= s[imax] - 1e-6:
+                jmax += 1
+            split = 0.5 * (imax + jmax)
+            # blur (defocus, pixel integration) shrinks the fringe's amplitude but not Ia: rescale so
+            # the half-period peaks at 1, the top taken from a parabola through the 3 highest samples
+            top = s[imax]
+            if 0 < imax < n - 1 and jmax == imax:
+                c2 = s[imax - 1] - 2.0 * s[imax] + s[imax + 1]
+                if c2 < 0:
+                    dv = 0.5 * (s[imax - 1] - s[imax + 1]) / c2
+                    top = s[imax] - 0.25 * (s[imax - 1] - s[imax + 1]) * dv
+            top = min(max(top, s[imax]), 1.25 * s[imax])
+            if top > 0.2:
+                for i in range(n):
+                    s[i] = min(s[i] / top, 1.0)
+            v = np.empty(n)
+            wt = np.empty(n)
+            reliable = np.zeros(n, np.bool_)
+            for i in range(n):
+                asn = np.arcsin(s[i])
+                v[i] = asn if i < split or (i == split and p0 + i - xa < xb - p0 - i) else np.pi - asn
+                reliable[i] = s[i] < peak
+                wt[i] = max(1.0 - s[i] * s[i], min_w)
+            # bridge the peak zone linearly between the nearest reliable flank samples (or crossings)
+            i = 0
+            while i < n:
+                if reliable[i]:
+                    i += 1
+                    continue
+                j = i
+                while j < n and not reliable[j]:
+                    j += 1
+                if i > 0:
+                    xl, vl = float(p0 + i - 1), v[i - 1]
+                else:
+                    xl, vl = xa, 0.0
+                if j < n:
+                    xr, vr = float(p0 + j), v[j]
+                else:
+                    xr, vr = xb, np.pi
+                for q in range(i, j):
+                    t = (p0 + q - xl) / (xr - xl) if xr > xl else 0.5
+                    v[q] = vl + t * (vr - vl)
+                    wt[q] = max(min_w, 1.0 - peak * peak)
+                i = j
+            _pava(v, wt)
+            for i in range(n):
+                psi[y, p0 + i] = min(max(v[i], 0.0), np.pi)
+                seg[y, p0 + i] = a
+                wgt[y, p0 + i] = wt[i]
+    return psi
+
+
+def half_period_phase(sine: np.ndarray, crossings: Crossings, options: DenseOptions | None = None) -> HalfPeriodPhase:
+    """Unfold ``sin(phi)`` to a monotonic phase in [0, pi] inside every half-period of a view.
+
+    sine : (H, W) float32, ``sin(phi)`` (see :func:`fringescan.core.fringes.fringe_maps`).
+    crossings : the view's change-overs; a half-period is a pair of successive crossings of opposite
+        polarity, not longer than ``max_gap_factor`` times the row's median.
+    """
+    o = options or DenseOptions()
+    h, w = sine.shape
+    if crossings.row_start.size != h + 1:
+        raise ValueError(f"crossings hold {crossings.row_start.size - 1} rows, the sine map {h}")
+    psi = np.full((h, w), np.nan, np.float32)
+    seg = np.full((h, w), -1, np.int64)
+    wgt = np.zeros((h, w), np.float32)
+    _phase_kernel(sine.astype(np.float32, copy=False), crossings.x, crossings.polarity, crossings.row_start,
+                  float(o.peak_sine), float(o.max_gap_factor), float(o.min_weight), psi, seg, wgt)
+    return HalfPeriodPhase(psi=psi, segment=seg, weight=wgt)
+
+
+@numba.njit(cache=True)
+def _match_kernel(psi_a, seg_a, xb_cross, rs_b, psi_b, match, out_x):
+    h, w = psi_a.shape
+    wb = psi_b.shape[1]
+    for y in range(h):
+        x = 0
+        while x < w:
+            a = seg_a[y, x]
+            if a < 0:
+                x += 1
+                continue
+            j = match[a]
+            j1 = match[a + 1] if a + 1 < match.size else -1
+            # both ends matched to successive crossings of the other view's same row
+            if j < 0 or j1 != j + 1 or j1 >= rs_b[y + 1] or j < rs_b[y]:
+                x += 1
+                continue
+            xb0 = xb_cross[j]
+            xb1 = xb_cross[j1]
+            q0 = int(np.ceil(xb0))
+            q1 = min(int(np.floor(xb1)), wb - 1)
+            # samples of the other view's monotone phase: crossing, pixels, crossing
+            ns = max(q1 - q0 + 1, 0) + 2
+            sx = np.empty(ns)
+            sv = np.empty(ns)
+            sx[0] = xb0
+            sv[0] = 0.0
+            k = 1
+            for q in range(q0, q1 + 1):
+                v = psi_b[y, q]
+                if v == v:  # not NaN
+                    sx[k] = q
+                    sv[k] = psi_b[y, q]
+                    k += 1
+            sx[k] = xb1
+            sv[k] = np.pi
+            k += 1
+            while x < w and seg_a[y, x] == a:
+                t = psi_a[y, x]
+                # first sample at or above t (samples are non-decreasing)
+                lo = 0
+                while lo < k - 1 and sv[lo + 1] < t:
+                    lo += 1
+                hi = lo + 1
+                if hi >= k:
+                    hi = k - 1
+                if sv[hi] > sv[lo]:
+                    f = (t - sv[lo]) / (sv[hi] - sv[lo])
+                    f = min(max(f, 0.0), 1.0)
+                    xr = sx[lo] + f * (sx[hi] - sx[lo])
+                else:
+                    xr = 0.5 * (sx[lo] + sx[hi])
+                out_x[y, x] = xr
+                x += 1
+    return out_x
+
+
+def match_dense(phase_a: HalfPeriodPhase, crossings_b: Crossings, phase_b: HalfPeriodPhase,
+                match_ab: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For every pixel of view a, the sub-pixel column in view b where the phase is the same.
+
+    phase_a, phase_b : unfolded phases of the two views (same rectified rows).
+    crossings_b : view b's change-overs.  match_ab : (N_a,) int64 partner in b of each crossing of a.
+    Returns (x_b, weight): (H, W) float64 column in b (NaN where unmatched) and (H, W) float32
+    confidence combining both views' phase conditioning.
+    """
+    h, w = phase_a.psi.shape
+    out_x = np.full((h, w), np.nan)
+    out_w = np.zeros((h, w), np.float32)
+    _match_kernel(phase_a.psi, phase_a.segment, crossings_b.x, crossings_b.row_start,
+                  phase_b.psi, match_ab, out_x)
+    # partner confidence sampled at the matched column (nearest pixel)
+    ok = np.isfinite(out_x)
+    ys, xs = np.nonzero(ok)
+    xb = np.clip(np.rint(out_x[ok]).astype(np.int64), 0, phase_b.weight.shape[1] - 1)
+    wb = phase_b.weight[ys, xb]
+    wa = phase_a.weight[ys, xs]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out_w[ys, xs] = np.where((wa > 0) & (wb > 0), 1.0 / (1.0 / np.maximum(wa, 1e-6) + 1.0 / np.maximum(wb, 1e-6)), 0.0)
+    return out_x, out_w
+
+
+@numba.njit(cache=True)
+def _smooth_kernel(d, wt, ry, rx, edge, out):
+    h, w = d.shape
+    for y in range(h):
+        for x in range(w):
+            c = d[y, x]
+            if c != c:
+                continue
+            s0 = 0.0
+            sx = 0.0
+            sy = 0.0
+            sxx = 0.0
+            sxy = 0.0
+            syy = 0.0
+            sd = 0.0
+            sdx = 0.0
+            sdy = 0.0
+            for yy in range(max(0, y - ry), min(h, y + ry + 1)):
+                dy = yy - y
+                for xx in range(max(0, x - rx), min(w, x + rx + 1)):
+                    v = d[yy, xx]
+                    if v != v:
+                        continue
+                    dx = xx - x
+                    # edge-aware: a neighbour beyond the slope-corrected edge threshold is another surface
+                    if abs(v - c) > edge * (1.0 + 0.5 * abs(dx)):
+                        continue
+                    q = wt[yy, xx]
+                    s0 += q
+                    sx += q * dx
+                    sy += q * dy
+                    sxx += q * dx * dx
+                    sxy += q * dx * dy
+                    syy += q * dy * dy
+                    sd += q * v
+                    sdx += q * v * dx
+                    sdy += q * v * dy
+            if s0 <= 0:
+                continue
+            # weighted least-squares plane d = b0 + b1 dx + b2 dy; the value at the centre is b0
+            a00, a01, a02 = s0, sx, sy
+            a11, a12, a22 = sxx, sxy, syy
+            det = (a00 * (a11 * a22 - a12 * a12) - a01 * (a01 * a22 - a12 * a02) + a02 * (a01 * a12 - a11 * a02))
+            if abs(det) < 1e-9 * (s0 ** 3 + 1e-30):
+                out[y, x] = sd / s0
+                continue
+            c00 = a11 * a22 - a12 * a12
+            c01 = -(a01 * a22 - a02 * a12)
+            c02 = a01 * a12 - a02 * a11
+            out[y, x] = (c00 * sd + c01 * sdx + c02 * sdy) / det
+    return out
+
+
+def smooth_disparity(disparity: np.ndarray, weight: np.ndarray, radius_px: tuple[int, int],
+                     edge_px: float) -> np.ndarray:
+    """Edge-aware weighted local-plane regression of a disparity map.
+
+    disparity : (H, W) float64 px, NaN where invalid.  weight : (H, W) float, confidence.
+    radius_px : (rows, cols) half-window.  A plane (not a mean) keeps slanted surfaces unbiased
+    where the window is cut by an edge.  Returns (H, W) float64, NaN where the input is.
+    """
+    ry, rx = int(radius_px[0]), int(radius_px[1])
+    if ry == 0 and rx == 0:
+        return disparity.copy()
+    out = np.full(disparity.shape, np.nan)
+    _smooth_kernel(np.asarray(disparity, np.float64), np.asarray(weight, np.float64), ry, rx, float(edge_px), out)
+    return out

@@ -1,0 +1,202 @@
+"""Left/right matching of fringe change-overs on each rectified row by dynamic programming.
+
+Cox et al.'s maximum-likelihood stereo, on primitives instead of pixels: the ordering constraint
+holds along a row of a face, polarities must agree, a match costs the dissimilarity of what
+surrounds the two crossings (texture of the white image, local fringe widths) and every crossing
+left unmatched (occluded, out of view, or a false crossing) costs a fixed occlusion penalty.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numba
+import numpy as np
+
+from .fringes import Crossings
+
+# sample offsets across and along the fringe for the texture descriptor, in local half-periods / rows
+_OFFSETS_X = np.array([-1.0, -0.5, 0.0, 0.5, 1.0], np.float32)
+_OFFSETS_Y = np.array([-2.0, 0.0, 2.0], np.float32)
+
+
+@dataclass(frozen=True)
+class MatchOptions:
+    """Costs of the row matcher (dimensionless; a match is kept when it costs less than two skips).
+
+    occlusion_cost : cost of leaving one crossing unmatched.
+    texture_scale : mean absolute difference of gain-normalised white samples that costs 1.
+    width_scale : |log| ratio of local fringe widths that costs 1.
+    prior_scale : cost 1 at this distance (in local half-periods) from a prior right position.
+    disparity_range_px : (min, max) allowed ``x_left - x_right`` in rectified pixels.
+    """
+
+    occlusion_cost: float = 1.0
+    texture_scale: float = 0.06
+    width_scale: float = 0.35
+    prior_scale: float = 0.5
+    disparity_range_px: tuple[float, float] = (-1e9, 1e9)
+
+    def __post_init__(self) -> None:
+        for name in ("occlusion_cost", "texture_scale", "width_scale", "prior_scale"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"MatchOptions.{name} must be > 0, got {getattr(self, name)}")
+        lo, hi = self.disparity_range_px
+        if not lo < hi:
+            raise ValueError(f"MatchOptions.disparity_range_px must be (min, max) with min < max, got {(lo, hi)}")
+
+
+def local_widths(c: Crossings) -> np.ndarray:
+    """(N,) float32: mean distance to the neighbouring crossings on the same row, pixels."""
+    x = c.x
+    n = x.size
+    gl = np.full(n, np.nan)
+    gr = np.full(n, np.nan)
+    if n > 1:
+        same = np.diff(c.rows) == 0
+        d = np.diff(x)
+        gr[:-1] = np.where(same, d, np.nan)
+        gl[1:] = np.where(same, d, np.nan)
+    w = np.nanmean(np.stack([gl, gr]), axis=0) if n else np.zeros(0)
+    return np.nan_to_num(w, nan=0.0).astype(np.float32)
+
+
+def texture_descriptors(white: np.ndarray, c: Crossings, widths: np.ndarray) -> np.ndarray:
+    """(N, K) float32 gain-normalised samples of the white image around each crossing.
+
+    Samples sit at fractions of the local half-period across the fringe and a few rows along it,
+    so the descriptor is the same in both views whatever the fringe width and the camera gain.
+    """
+    if len(c) == 0:
+        return np.zeros((0, _OFFSETS_X.size * _OFFSETS_Y.size), np.float32)
+    y = c.rows.astype(np.float32)
+    hw = np.maximum(widths, 1.0)
+    sx = (c.x.astype(np.float32)[:, None, None] + _OFFSETS_X[None, None, :] * hw[:, None, None])
+    sy = np.broadcast_to(y[:, None, None] + _OFFSETS_Y[None, :, None], sx.shape)
+    sx = np.ascontiguousarray(sx.reshape(-1, 1, 1), np.float32)
+    sy = np.ascontiguousarray(sy.reshape(-1, 1, 1), np.float32)
+    v = cv2.remap(white.astype(np.float32), sx, sy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    v = v.reshape(len(c), -1)
+    return (v / np.maximum(v.mean(axis=1, keepdims=True), 1e-3)).astype(np.float32)
+
+
+@numba.njit(cache=True)
+def _dp_rows(lx, lp, lrs, lw, lf, rx, rp, rrs, rw, rf, prior, occ, tex_s, wid_s, pri_s, dlo, dhi, match):
+    h = lrs.size - 1
+    k = lf.shape[1]
+    big = 1e30
+    for y in range(h):
+        la, lb = lrs[y], lrs[y + 1]
+        ra, rb = rrs[y], rrs[y + 1]
+        n = lb - la
+        m = rb - ra
+        if n == 0 or m == 0:
+            continue
+        D = np.empty((n + 1, m + 1), np.float64)
+        B = np.empty((n + 1, m + 1), np.int8)
+        for j in range(m + 1):
+            D[0, j] = j * occ
+            B[0, j] = 2
+        for i in range(1, n + 1):
+            D[i, 0] = i * occ
+            B[i, 0] = 1
+            a = la + i - 1
+            for j in range(1, m + 1):
+                best = D[i - 1, j] + occ
+                bb = 1
+                t = D[i, j - 1] + occ
+                if t < best:
+                    best = t
+                    bb = 2
+                b = ra + j - 1
+                d = lx[a] - rx[b]
+                if lp[a] == rp[b] and d >= dlo and d <= dhi:
+                    tc = 0.0
+                    for q in range(k):
+                        tc += abs(lf[a, q] - rf[b, q])
+                    c = min(tc / k / tex_s, 3.0)
+                    if lw[a] > 0 and rw[b] > 0:
+                        c += min(abs(np.log(lw[a] / rw[b])) / wid_s, 3.0)
+                    if prior[a] == prior[a]:  # not NaN
+                        hw = max(lw[a], 1.0)
+                        c += min(abs(rx[b] - prior[a]) / (hw * pri_s), 3.0)
+                    t = D[i - 1, j - 1] + c
+                    if t < best:
+                        best = t
+                        bb = 0
+                D[i, j] = best
+                B[i, j] = bb
+        i, j = n, m
+        while i > 0 and j > 0:
+            bb = B[i, j]
+            if bb == 0:
+                match[la + i - 1] = ra + j - 1
+                i -= 1
+                j -= 1
+            elif bb == 1:
+                i -= 1
+            else:
+                j -= 1
+    return match
+
+
+def match_rows(left: Crossings, right: Crossings, white_left: np.ndarray, white_right: np.ndarray,
+               options: MatchOptions | None = None, prior_x_right: np.ndarray | None = None) -> np.ndarray:
+    """Match left to right crossings, row by row.
+
+    left, right : crossings of the two rectified views (same number of rows).
+    white_left, white_right : (H, W) rectified white images (grey levels), for the texture cost.
+    prior_x_right : optional (N_left,) float64 expected right column of each left crossing (NaN: none).
+    Returns (N_left,) int64: index into ``right`` of each left crossing's match, -1 where unmatched.
+    """
+    o = options or MatchOptions()
+    if left.row_start.size != right.row_start.size:
+        raise ValueError("left and right crossings must come from images with the same number of rows")
+    lw, rw = local_widths(left), local_widths(right)
+    lf = texture_descriptors(white_left, left, lw)
+    rf = texture_descriptors(white_right, right, rw)
+    prior = (np.full(len(left), np.nan) if prior_x_right is None
+             else np.asarray(prior_x_right, np.float64).reshape(-1))
+    if prior.size != len(left):
+        raise ValueError(f"prior_x_right must have one value per left crossing ({len(left)}), got {prior.size}")
+    match = np.full(len(left), -1, np.int64)
+    lo, hi = o.disparity_range_px
+    return _dp_rows(left.x, left.polarity, left.row_start, lw, lf, right.x, right.polarity, right.row_start,
+                    rw, rf, prior, o.occlusion_cost, o.texture_scale, o.width_scale, o.prior_scale,
+                    float(lo), float(hi), match)
+
+
+def disparity_prior(left: Crossings, right: Crossings, match: np.ndarray, rows_radius: int = 12,
+                    cols_radius_widths: float = 4.0) -> np.ndarray:
+    """Robust expected right column of every left crossing from its neighbours' matches.
+
+    For each left crossing, the median disparity of matched crossings within ``rows_radius`` rows
+    and ``cols_radius_widths`` local fringe widths; a row whose matcher slipped by a fringe is
+    outvoted by the rows around it.  Returns (N_left,) float64, NaN where no neighbour matched.
+    """
+    out = np.full(len(left), np.nan)
+    ok = match >= 0
+    if not ok.any():
+        return out
+    rows = left.rows
+    disp = np.where(ok, left.x - right.x[np.maximum(match, 0)], np.nan)
+    widths = np.maximum(local_widths(left), 1.0)
+    return _prior_kernel(left.x, rows, left.row_start, disp, widths, rows_radius, cols_radius_widths, out)
+
+
+@numba.njit(cache=True)
+def _prior_kernel(x, rows, rs, disp, widths, rr, cw, out):
+    h = rs.size - 1
+    buf = np.empty(4096, np.float64)
+    for a in range(x.size):
+        y = rows[a]
+        rad = cw * widths[a]
+        cnt = 0
+        for yy in range(max(0, y - rr), min(h, y + rr + 1)):
+            for b in range(rs[yy], rs[yy + 1]):
+                if abs(x[b] - x[a]) <= rad and disp[b] == disp[b] and cnt < 4096:
+                    buf[cnt] = disp[b]
+                    cnt += 1
+        if cnt >= 3:
+            out[a] = x[a] - np.median(buf[:cnt])
+    return out

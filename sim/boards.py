@@ -1,0 +1,400 @@
+"""Calibration views for the simulated rig: a printed board at random poses, and the grey ramp.
+
+An analytic per-pixel renderer, independent of the GL renderer: each camera pixel is turned into
+its exact ray with the camera's distortion model (``cv2.undistortPoints`` iterated to 1e-10 px),
+the ray meets the board plane, and the board's print is sampled there. Pixels that straddle an
+edge of the print are supersampled (``supersample`` x ``supersample`` sub-pixels, placed through
+the local Jacobian of the pixel-to-board mapping, exact to ~1e-5 px). The board is lit by the
+projector showing white (a point source at its centre, Lambertian, inverse-square fall-off) plus
+ambient light; optional Gaussian blur (defocus), then read noise and 8-bit quantisation.
+
+The grey ramp: a matte wall facing the rig, lit by the projector showing one uniform command
+level at a time through its true response (``ProjectorModel.response``: black level + gamma),
+only inside the projector's frustum, seen by both cameras.
+
+``python -m fringescan.sim.boards OUT [--views N] [--seed S] [--size W H] [--ramp]`` writes
+``OUT/left_NNN.png``, ``OUT/right_NNN.png`` (and ``OUT/ramp/ramp_LLL_{left,right}.png``) and
+``OUT/sim_rig.json`` (the truth), ready for ``fringescan calibrate --from OUT``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from fringescan.core.calibration import Board, Checkerboard, CharucoSpec
+from fringescan.core.rig import CameraModel
+from fringescan.sim.rig import SimRig
+
+CAMERAS = ("left", "right")
+
+
+@dataclass(frozen=True)
+class BoardPose:
+    """Board pose in the left camera frame: ``X_left = R @ [u, v, 0] + t`` (mm)."""
+
+    R: np.ndarray
+    t: np.ndarray
+
+
+@dataclass(frozen=True)
+class ViewOptions:
+    """How the board views look.
+
+    noise_sigma : read noise, grey levels (8-bit).  blur_sigma_px : Gaussian defocus, px (0: sharp).
+    ambient : ambient light relative to the projector's white at its reference distance.
+    exposure : grey level fraction of full scale for white paper facing the projector at its
+        reference distance.  white, black : reflectance of the print's paper and ink.
+    background : reflectance of whatever lies behind the board.  supersample : sub-pixels per
+    axis at print edges.
+    """
+
+    noise_sigma: float = 1.5
+    blur_sigma_px: float = 0.0
+    ambient: float = 0.15
+    exposure: float = 0.8
+    white: float = 0.85
+    black: float = 0.06
+    background: float = 0.2
+    supersample: int = 8
+
+
+def _rodrigues(axis: np.ndarray, angle_rad: float) -> np.ndarray:
+    R, _ = cv2.Rodrigues(np.asarray(axis, np.float64).reshape(3) / np.linalg.norm(axis) * angle_rad)
+    return R
+
+
+class CameraRays:
+    """Pixel-centre rays of one camera: (H, W, 3) float64, normalised so that z = 1."""
+
+    def __init__(self, camera: CameraModel):
+        w, h = camera.size
+        u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-10)
+        n = cv2.undistortPoints(np.stack([u, v], -1).reshape(-1, 1, 2), camera.K, camera.dist, None, None, None,
+                                crit).reshape(h, w, 2)
+        self.camera = camera
+        self.rays = np.concatenate([n, np.ones((h, w, 1))], axis=2)
+        # Field of view in normalised coordinates, to reject points that lie outside the image
+        # (where a polynomial distortion model may fold back into it).
+        border = np.concatenate([n[0], n[-1], n[:, 0], n[:, -1]])
+        self.fov = (border[:, 0].min(), border[:, 0].max(), border[:, 1].min(), border[:, 1].max())
+
+    def project(self, X_cam: np.ndarray, margin_px: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """Pixels (N, 2) of camera-frame points X_cam (N, 3) and whether each is in view."""
+        X = np.asarray(X_cam, np.float64).reshape(-1, 3)
+        z = X[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xn, yn = X[:, 0] / z, X[:, 1] / z
+        x0, x1, y0, y1 = self.fov
+        ok = (z > 0) & (xn > x0) & (xn < x1) & (yn > y0) & (yn < y1)
+        px, _ = cv2.projectPoints(np.where(ok[:, None], X, [[0, 0, 1.0]]), np.zeros(3), np.zeros(3),
+                                  self.camera.K, self.camera.dist)
+        px = px.reshape(-1, 2)
+        w, h = self.camera.size
+        ok &= (px[:, 0] >= margin_px) & (px[:, 0] <= w - 1 - margin_px)
+        ok &= (px[:, 1] >= margin_px) & (px[:, 1] <= h - 1 - margin_px)
+        return px, ok
+
+
+def _albedo_fn(board: Board):
+    """Reflectance function of the print: (u_mm, v_mm) arrays -> 0..1, NaN off the sheet."""
+    if isinstance(board, Checkerboard):
+        return lambda u, v: board.albedo(u, v), board.sheet_extent_mm()
+    if isinstance(board, CharucoSpec):
+        ppm = max(8.0, 8 * 7 / board.marker_mm)  # >= 8 print pixels per marker bit
+        img = board.image(ppm).astype(np.float64) / 255.0
+        h, w = img.shape
+        margin = 0.5 * board.square_mm
+        W, H = board.squares_x * board.square_mm, board.squares_y * board.square_mm
+
+        def albedo(u, v):
+            iu = np.floor(u * w / W).astype(np.int64)
+            iv = np.floor(v * h / H).astype(np.int64)
+            inside = (iu >= 0) & (iu < w) & (iv >= 0) & (iv < h)
+            out = np.where(inside, img[np.clip(iv, 0, h - 1), np.clip(iu, 0, w - 1)], 1.0)
+            sheet = (u >= -margin) & (u < W + margin) & (v >= -margin) & (v < H + margin)
+            return np.where(sheet, out, np.nan)
+        return albedo, (-margin, W + margin, -margin, H + margin)
+    raise ValueError(f"board must be a Checkerboard or CharucoSpec, got {type(board).__name__}")
+
+
+def _feature_points(board: Board) -> np.ndarray:
+    """Board points (N, 3) that must be in view: the outer corners of the pattern."""
+    if isinstance(board, Checkerboard):
+        s = board.square_mm
+        u0, u1, v0, v1 = -s, board.cols * s, -s, board.rows * s
+    else:
+        u0, u1, v0, v1 = 0.0, board.squares_x * board.square_mm, 0.0, board.squares_y * board.square_mm
+    uu, vv = np.meshgrid(np.linspace(u0, u1, 7), np.linspace(v0, v1, 7))
+    return np.stack([uu.ravel(), vv.ravel(), np.zeros(uu.size)], axis=1)
+
+
+def _board_centre(board: Board) -> np.ndarray:
+    u0, u1, v0, v1 = _albedo_fn(board)[1] if isinstance(board, CharucoSpec) else board.sheet_extent_mm()
+    return np.array([(u0 + u1) / 2, (v0 + v1) / 2, 0.0])
+
+
+class BoardSimulator:
+    """Renders a board at random poses in both cameras of a simulated rig.
+
+    sim_rig : a `SimRig` (the projector lights the board).  board : `Checkerboard` or `CharucoSpec`.
+    distance_mm : (near, far) range of the board centre's depth in the left camera, default the
+    rig's subject distance -250 .. +200 mm.  max_tilt_deg : largest tilt away from facing the rig.
+    max_roll_deg : largest turn about the board's normal.
+    """
+
+    def __init__(self, sim_rig: SimRig, board: Board, options: ViewOptions | None = None, *,
+                 distance_mm: tuple[float, float] | None = None, max_tilt_deg: float = 40.0,
+                 max_roll_deg: float = 180.0):
+        if not isinstance(sim_rig, SimRig):
+            raise ValueError(f"sim_rig must be a SimRig, got {type(sim_rig).__name__}")
+        self.sim_rig = sim_rig
+        self.board = board
+        self.options = options or ViewOptions()
+        if self.options.supersample < 1:
+            raise ValueError(f"supersample must be >= 1, got {self.options.supersample}")
+        z = float(sim_rig.subject_point[2])
+        self.distance_mm = tuple(distance_mm) if distance_mm is not None else (max(z - 250.0, 150.0), z + 200.0)
+        if not 0 < self.distance_mm[0] < self.distance_mm[1]:
+            raise ValueError(f"distance_mm must be (near, far) with 0 < near < far, got {distance_mm}")
+        self.max_tilt_rad = math.radians(max_tilt_deg)
+        self.max_roll_rad = math.radians(max_roll_deg)
+        self._rays = {c: CameraRays(sim_rig.camera(c)) for c in CAMERAS}
+        self._albedo, _ = _albedo_fn(board)
+
+    # ------------------------------------------------------------------ poses
+    def random_poses(self, n: int, rng: np.random.Generator | int | None = None,
+                     max_tries: int = 20000) -> list[BoardPose]:
+        """``n`` poses at which both cameras see the whole pattern, 8 px clear of the image border."""
+        rng = np.random.default_rng(rng)
+        poses: list[BoardPose] = []
+        left = self.sim_rig.left
+        mid = 0.5 * (np.zeros(3) + (-self.sim_rig.R.T @ self.sim_rig.T))
+        feats = _feature_points(self.board)
+        centre = _board_centre(self.board)
+        for _ in range(max_tries):
+            if len(poses) == n:
+                return poses
+            w, h = left.size
+            px = np.array([rng.uniform(0.1, 0.9) * w, rng.uniform(0.1, 0.9) * h])
+            ray = self._rays["left"].rays[int(px[1]), int(px[0])]
+            P = ray * rng.uniform(*self.distance_mm)
+            z_axis = (P - mid) / np.linalg.norm(P - mid)   # facing the rig: board z away from it
+            x_axis = np.cross([0.0, 1.0, 0.0], z_axis)
+            x_axis /= np.linalg.norm(x_axis)
+            R0 = np.stack([x_axis, np.cross(z_axis, x_axis), z_axis], axis=1)  # columns: board axes
+            tilt_axis_angle = rng.uniform(0, 2 * np.pi)
+            tilt = self.max_tilt_rad * math.sqrt(rng.uniform())
+            axis = R0 @ np.array([math.cos(tilt_axis_angle), math.sin(tilt_axis_angle), 0.0])
+            roll = rng.uniform(-self.max_roll_rad, self.max_roll_rad)
+            R = _rodrigues(axis, tilt) @ R0 @ _rodrigues(np.array([0, 0, 1.0]), roll)
+            t = P - R @ centre
+            if self._visible(R, t, feats):
+                poses.append(BoardPose(R, t))
+        raise ValueError(f"found only {len(poses)} of {n} board poses that both cameras see; "
+                         f"is the board ({self.board}) too large for the field of view?")
+
+    def _visible(self, R: np.ndarray, t: np.ndarray, feats: np.ndarray) -> bool:
+        for cam in CAMERAS:
+            Rc, Tc = self.sim_rig.pose(cam)
+            Rcb = Rc @ R
+            p = Rc @ t + Tc
+            n = Rcb[:, 2]
+            if n @ p <= 0 or (n @ p) / np.linalg.norm(p) < math.cos(math.radians(70)):
+                return False  # seen from behind or too grazing
+            X = feats @ Rcb.T + p
+            _, ok = self._rays[cam].project(X, margin_px=8.0)
+            if not ok.all():
+                return False
+        return True
+
+    def project_points(self, camera: str, pose: BoardPose, board_points: np.ndarray) -> np.ndarray:
+        """True pixels (N, 2) of board points (N, 3) mm in camera ``camera``."""
+        Rc, Tc = self.sim_rig.pose(camera)
+        X = np.asarray(board_points, np.float64) @ (Rc @ pose.R).T + (Rc @ pose.t + Tc)
+        px, _ = self._rays[camera].project(X)
+        return px
+
+    # ------------------------------------------------------------------ rendering
+    def render(self, camera: str, pose: BoardPose, rng: np.random.Generator | int | None = None) -> np.ndarray:
+        """(H, W) uint8 image of the board at ``pose`` seen by ``camera`` under white projection."""
+        rng = np.random.default_rng(rng)
+        o = self.options
+        Rc, Tc = self.sim_rig.pose(camera)
+        Rcb = Rc @ pose.R
+        p = Rc @ pose.t + Tc
+        n = Rcb[:, 2]
+        d = self._rays[camera].rays
+        denom = d @ n
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = (n @ p) / denom
+        front = np.isfinite(s) & (s > 0)
+        X = d * np.where(front, s, np.nan)[..., None]
+        local = (X - p) @ Rcb  # board coordinates (u, v, ~0)
+        u, v = local[..., 0], local[..., 1]
+        refl = self._reflectance(u, v)
+
+        # Supersample pixels where the print changes within the 3x3 neighbourhood.
+        code = np.where(front, refl, -1.0).astype(np.float32)
+        k = np.ones((3, 3), np.uint8)
+        edge = (cv2.dilate(code, k) != cv2.erode(code, k)) & front
+        if o.supersample > 1 and edge.any():
+            du_x, du_y = np.gradient(u, axis=1), np.gradient(u, axis=0)
+            dv_x, dv_y = np.gradient(v, axis=1), np.gradient(v, axis=0)
+            ys, xs = np.nonzero(edge)
+            m = o.supersample
+            off = (np.arange(m) + 0.5) / m - 0.5
+            ox, oy = [a.ravel() for a in np.meshgrid(off, off)]
+            uu = u[ys, xs][:, None] + du_x[ys, xs][:, None] * ox + du_y[ys, xs][:, None] * oy
+            vv = v[ys, xs][:, None] + dv_x[ys, xs][:, None] * ox + dv_y[ys, xs][:, None] * oy
+            refl[ys, xs] = self._reflectance(uu, vv).mean(axis=1)
+        refl = np.where(front, refl, o.background)
+
+        # White projection from the projector's centre: Lambertian, inverse-square fall-off.
+        proj = self.sim_rig.projector
+        L = Rc @ proj.centre + Tc
+        to_l = L - np.where(front[..., None], X, p)
+        r = np.linalg.norm(to_l, axis=2)
+        cos = np.clip(-(to_l @ n) / r, 0.0, 1.0)  # light on the printed side (-n faces the rig)
+        irr = proj.response(1.0) * cos * (proj.reference_distance_mm / r) ** 2
+        irr = np.where(front, irr, 0.3)  # the background is lit too, dimly
+        img = o.exposure * refl * (o.ambient + irr) * 255.0
+        if o.blur_sigma_px > 0:
+            img = cv2.GaussianBlur(img, (0, 0), o.blur_sigma_px)
+        img = img + rng.normal(0.0, o.noise_sigma, img.shape)
+        return np.clip(np.round(img), 0, 255).astype(np.uint8)
+
+    def _reflectance(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        a = self._albedo(u, v)
+        o = self.options
+        return np.where(np.isnan(a), o.background, o.black + (o.white - o.black) * np.nan_to_num(a))
+
+    def render_views(self, n: int, seed: int = 0) -> tuple[list[BoardPose], list[dict[str, np.ndarray]]]:
+        """``n`` random poses and, for each, ``{"left": image, "right": image}`` (seeded)."""
+        rng = np.random.default_rng(seed)
+        poses = self.random_poses(n, rng)
+        return poses, [{c: self.render(c, pose, rng) for c in CAMERAS} for pose in poses]
+
+
+# ------------------------------------------------------------------------------------ grey ramp
+def ramp_levels(n: int = 17) -> np.ndarray:
+    """``n`` command levels from 0 to 255, evenly spaced (int)."""
+    if n < 4:
+        raise ValueError(f"a ramp needs at least 4 levels, got {n}")
+    return np.unique(np.round(np.linspace(0, 255, n)).astype(int))
+
+
+def render_ramp(sim_rig: SimRig, levels: np.ndarray | None = None, *, seed: int = 0,
+                noise_sigma: float = 1.5, ambient: float = 0.1, exposure: float = 0.75,
+                blur_sigma_px: float = 1.0, wall_distance_mm: float | None = None) -> dict[int, dict[str, np.ndarray]]:
+    """The grey ramp as both cameras see it: level -> {"left": (H, W) uint8, "right": ...}.
+
+    A matte wall (albedo 0.6-0.9, smoothly varying) faces the rig at ``wall_distance_mm`` (default
+    the subject distance) through the subject point. The projector shows each uniform command
+    level through its true response; ambient light adds ``ambient`` of the projector's white.
+    """
+    if not isinstance(sim_rig, SimRig):
+        raise ValueError(f"sim_rig must be a SimRig, got {type(sim_rig).__name__}")
+    levels = ramp_levels() if levels is None else np.asarray(levels, int)
+    if levels.min() < 0 or levels.max() > 255:
+        raise ValueError("ramp levels must be in 0..255")
+    rng = np.random.default_rng(seed)
+    proj = sim_rig.projector
+    mid = 0.5 * (-sim_rig.R.T @ sim_rig.T)
+    P0 = np.asarray(sim_rig.subject_point, np.float64)
+    if wall_distance_mm is not None:
+        P0 = mid + (P0 - mid) / np.linalg.norm(P0 - mid) * wall_distance_mm
+    n_w = (P0 - mid) / np.linalg.norm(P0 - mid)  # wall normal, pointing away from the rig
+    out: dict[int, dict[str, np.ndarray]] = {int(lv): {} for lv in levels}
+    for cam in CAMERAS:
+        rays = CameraRays(sim_rig.camera(cam)).rays
+        Rc, Tc = sim_rig.pose(cam)
+        n = Rc @ n_w
+        p = Rc @ P0 + Tc
+        s = (n @ p) / (rays @ n)
+        X_c = rays * s[..., None]
+        X_w = (X_c - Tc) @ Rc  # back to the left frame
+        pp = proj.project(X_w)
+        pw, ph = proj.size
+        lit = (pp[..., 0] > -0.5) & (pp[..., 0] < pw - 0.5) & (pp[..., 1] > -0.5) & (pp[..., 1] < ph - 0.5)
+        to_l = proj.centre - X_w
+        r = np.linalg.norm(to_l, axis=2)
+        cos = np.clip(-(to_l @ n_w) / r, 0, 1)
+        geom = lit * cos * (proj.reference_distance_mm / r) ** 2
+        if blur_sigma_px > 0:  # projector and camera defocus soften the frustum's edge
+            geom = cv2.GaussianBlur(geom.astype(np.float64), (0, 0), blur_sigma_px)
+        # A wall with a gentle, smooth albedo pattern (fixed in the wall, seen by both cameras).
+        e1 = np.cross([0.0, 1.0, 0.0], n_w)
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(n_w, e1)
+        a, b = (X_w - P0) @ e1, (X_w - P0) @ e2
+        albedo = 0.75 + 0.08 * np.sin(a / 37.0) * np.cos(b / 53.0) + 0.05 * np.sin((a + b) / 91.0)
+        for lv in levels:
+            emitted = proj.response(lv / 255.0)
+            img = exposure * albedo * (ambient + emitted * geom) * 255.0
+            img = img + rng.normal(0.0, noise_sigma, img.shape)
+            out[int(lv)][cam] = np.clip(np.round(img), 0, 255).astype(np.uint8)
+    return out
+
+
+# --------------------------------------------------------------------------------- writing files
+def write_views(out_dir: str | Path, views: list[dict[str, np.ndarray]]) -> list[Path]:
+    """Write ``left_NNN.png`` / ``right_NNN.png`` pairs; returns the paths."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for i, view in enumerate(views):
+        for cam in CAMERAS:
+            path = out / f"{cam}_{i:03d}.png"
+            if not cv2.imwrite(str(path), view[cam]):
+                raise OSError(f"{path}: could not write the image")
+            paths.append(path)
+    return paths
+
+
+def write_ramp(out_dir: str | Path, ramp: dict[int, dict[str, np.ndarray]]) -> list[Path]:
+    """Write ``ramp_LLL_left.png`` / ``ramp_LLL_right.png`` for each level; returns the paths."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for lv, imgs in sorted(ramp.items()):
+        for cam, img in imgs.items():
+            path = out / f"ramp_{lv:03d}_{cam}.png"
+            if not cv2.imwrite(str(path), img):
+                raise OSError(f"{path}: could not write the image")
+            paths.append(path)
+    return paths
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m fringescan.sim.boards", description=__doc__.split("\n\n")[0])
+    p.add_argument("out", help="folder to write the views into")
+    p.add_argument("--views", type=int, default=15)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--size", nargs=2, type=int, default=(1600, 1200), metavar=("W", "H"))
+    p.add_argument("--board", default="9x6", help="inner corners COLSxROWS (default 9x6)")
+    p.add_argument("--square-mm", type=float, default=20.0)
+    p.add_argument("--noise", type=float, default=1.5, help="read noise, grey levels")
+    p.add_argument("--ramp", action="store_true", help="also write the grey ramp into OUT/ramp")
+    p.add_argument("--gamma", type=float, default=2.2, help="projector gamma for the ramp")
+    args = p.parse_args(argv)
+    cols, rows = (int(x) for x in args.board.split("x"))
+    rig = SimRig.default(size=tuple(args.size), gamma=args.gamma)
+    sim = BoardSimulator(rig, Checkerboard(cols, rows, args.square_mm), ViewOptions(noise_sigma=args.noise))
+    _, views = sim.render_views(args.views, args.seed)
+    write_views(args.out, views)
+    if args.ramp:
+        write_ramp(Path(args.out) / "ramp", render_ramp(rig, seed=args.seed, noise_sigma=args.noise))
+    (Path(args.out) / "sim_rig.json").write_text(json.dumps(rig.to_json(), indent=1))
+    print(f"wrote {args.views} view pairs to {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
