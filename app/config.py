@@ -32,6 +32,8 @@ Example (every key optional; these are the defaults)::
     size = [640, 480]
     seed = 0
     ...                        # timing and fault fields of SimConfig
+    [sim.render]               # passed to fringescan.sim.render.RenderOptions
+    noise = true
 """
 from __future__ import annotations
 
@@ -117,6 +119,7 @@ class SimConfig:
     stall_after_images: int = 0  # > 0: the right camera stops answering after that many images
     scene_rate_hz: float = 20.0  # scene frames (mesh_at t) per simulated second
     realtime: bool = False       # False: a virtual clock, so capture runs at the renderer's pace
+    render: dict = field(default_factory=dict)  # [sim.render]: fringescan.sim.render.RenderOptions fields
 
     def __post_init__(self) -> None:
         size = tuple(int(v) for v in self.size)
@@ -131,6 +134,8 @@ class SimConfig:
             raise ValueError(f"sim.drop_rate must be in [0, 1), got {self.drop_rate}")
         if self.stall_after_images < 0:
             raise ValueError(f"sim.stall_after_images must be >= 0, got {self.stall_after_images}")
+        if not isinstance(self.render, dict):
+            raise ValueError(f"[sim.render] must be a table of RenderOptions fields, got {self.render!r}")
 
 
 @dataclass(frozen=True)
@@ -178,6 +183,8 @@ def _build(cls, doc: dict, where: str):
             value = type(default)(value) if isinstance(default, float) or float(value).is_integer() else value
         if isinstance(default, tuple):
             value = tuple(value)
+        if isinstance(default, dict) and not isinstance(value, dict):
+            raise ValueError(f"[{where}.{name}] must be a table, got {value!r}")
         kw[name] = value
     return cls(**kw)
 
@@ -238,10 +245,17 @@ def config_to_toml(cfg: ScanConfig) -> str:
     def table(name: str, obj) -> None:
         lines.append("")
         lines.append(f"[{name}]")
+        subtables = []
         for f in fields(obj):
             v = getattr(obj, f.name)
-            if v is not None:
+            if isinstance(v, dict):
+                subtables.append((f.name, v))
+            elif v is not None:
                 lines.append(f"{f.name} = {_toml_value(v)}")
+        for sub, d in subtables:
+            lines.append("")
+            lines.append(f"[{name}.{sub}]")
+            lines.extend(f"{k} = {_toml_value(v)}" for k, v in d.items())
 
     table("capture", cfg.capture)
     table("projector", cfg.projector)

@@ -144,11 +144,20 @@ def log_images(rec: "rr.RecordingStream", images: dict[str, np.ndarray]) -> None
         rec.log(f"world/{name}/image", rr.Image(img))
 
 
-def log_cloud(rec: "rr.RecordingStream", cloud: "PointCloud", *, radius_mm: float = 0.4) -> None:
-    """Per frame: the fused cloud, points in mm in the world frame, RGB colours."""
+def log_cloud(rec: "rr.RecordingStream", cloud: "PointCloud", *, entity: str = "world/cloud",
+              radius_mm: float = 0.4) -> None:
+    """Per frame: a cloud (points in mm in the world frame, RGB colours) at ``entity``:
+    "world/cloud" the frame's own, "world/fused" the space-time one."""
     import rerun as rr
 
-    rec.log("world/cloud", rr.Points3D(cloud.points, colors=cloud.colors, radii=radius_mm))
+    rec.log(entity, rr.Points3D(cloud.points, colors=cloud.colors, radii=radius_mm))
+
+
+def log_sparse(rec: "rr.RecordingStream", points_mm: np.ndarray, *, radius_mm: float = 0.8) -> None:
+    """Per frame: the sparse model (matched fringe change-overs), (N, 3) mm, drawn in one colour."""
+    import rerun as rr
+
+    rec.log("world/sparse", rr.Points3D(points_mm, colors=[255, 160, 0], radii=radius_mm))
 
 
 def log_timings(rec: "rr.RecordingStream", timings_ms: dict[str, float]) -> None:
@@ -174,3 +183,83 @@ def log_message(rec: "rr.RecordingStream", text: str, *, level: str = "WARN") ->
 
 
 # ---- calibration (appended by the calibration engineer below this line) ----
+#
+# Entity layout of `fringescan calibrate` (its own blueprint; timeline ``grab`` = grab number):
+#
+#     calibration/<cam>/image            per grab: the camera's image
+#     calibration/<cam>/image/corners    per grab: detected board corners (green: still, orange: moving)
+#     calibration/<cam>/image/uncovered  per grab: coverage cells no accepted view has reached (red boxes)
+#     calibration/accepted               per grab: number of views accepted so far (Scalars)
+#     calibration/status                 per grab: what the operator should do next (TextLog)
+#     world/...                          at the end: the calibrated rig (see log_rig)
+
+def calibration_blueprint():
+    """Both camera images with their detections and coverage; accepted count and status below."""
+    import rerun.blueprint as rrb
+
+    return rrb.Blueprint(
+        rrb.Vertical(
+            rrb.Horizontal(
+                rrb.Spatial2DView(name="left camera", origin="calibration/left/image"),
+                rrb.Spatial2DView(name="right camera", origin="calibration/right/image"),
+            ),
+            rrb.Horizontal(
+                rrb.TimeSeriesView(name="views accepted", origin="calibration/accepted"),
+                rrb.TextLogView(name="status", origin="calibration/status"),
+            ),
+            row_shares=[3, 1],
+        ),
+        collapse_panels=True,
+    )
+
+
+def open_calibration_recording(args: argparse.Namespace) -> "rr.RecordingStream":
+    """A recording for `fringescan calibrate` (same sink options as a scan), with its blueprint."""
+    rec = open_recording(args, application_id=f"{APPLICATION_ID}-calibrate")
+    rec.send_blueprint(calibration_blueprint())
+    return rec
+
+
+def log_calibration_update(rec: "rr.RecordingStream", images: dict[str, np.ndarray], state) -> None:
+    """Per grab of the live calibration: images, detected corners, uncovered cells, status.
+
+    state : `fringescan.calibration.LiveState` (grabs, accepted, detections, still_count,
+    coverage: camera -> (ny, nx) corner counts, last_event).
+    """
+    import rerun as rr
+
+    rec.set_time("grab", sequence=int(state.grabs))
+    for name, img in images.items():
+        if img.dtype == np.uint16:
+            img = (img >> 8).astype(np.uint8)
+        rec.log(f"calibration/{name}/image", rr.Image(img))
+        det = (state.detections or {}).get(name)
+        if det is not None:
+            colour = [60, 220, 60] if state.still_count > 0 else [255, 160, 0]
+            rec.log(f"calibration/{name}/image/corners", rr.Points2D(det.corners, colors=colour, radii=3.0))
+        else:
+            rec.log(f"calibration/{name}/image/corners", rr.Clear(recursive=False))
+        counts = (state.coverage or {}).get(name)
+        if counts is not None:
+            ny, nx = counts.shape
+            h, w = img.shape[:2]
+            cy, cx = np.nonzero(counts == 0)
+            if cx.size:
+                mins = np.stack([cx * w / nx, cy * h / ny], axis=1)
+                sizes = np.tile([w / nx, h / ny], (cx.size, 1))
+                rec.log(f"calibration/{name}/image/uncovered",
+                        rr.Boxes2D(mins=mins, sizes=sizes, colors=[255, 60, 60]))
+            else:
+                rec.log(f"calibration/{name}/image/uncovered", rr.Clear(recursive=False))
+    rec.log("calibration/accepted", rr.Scalars(float(state.accepted)))
+    if state.last_event:
+        rec.log("calibration/status", rr.TextLog(state.last_event, level="INFO"))
+
+
+def log_calibration_result(rec: "rr.RecordingStream", rig: "Rig", report) -> None:
+    """At the end of a calibration: the rig (static, as a scan logs it) and the report's lines."""
+    import rerun as rr
+
+    log_rig(rec, rig)
+    for line in report.lines():
+        rec.log("calibration/status", rr.TextLog(line, level="WARN" if line.startswith("warning") else "INFO"))

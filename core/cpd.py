@@ -275,3 +275,35 @@ def register(source: np.ndarray, target: np.ndarray, options: CPDOptions | None 
     return CPDResult(field=field, moved=T, sigma_mm=float(np.sqrt(sigma2)), iterations=iterations,
                      inlier_fraction=float(np.mean(nn < gate_mm)),
                      median_residual_mm=float(np.median(nn)))
+
+
+def voxel_subsample(points: np.ndarray, count: int, seed: int = 0) -> np.ndarray:
+    """Indices of about ``count`` points, one random point per cell of a cubic grid.
+
+    A camera samples a surface with a density that is fixed to the camera, not to the surface; CPD matches
+    densities as well as shapes, so registering two frames sampled that way pulls the motion towards zero.
+    One point per voxel makes the density uniform on the surface.  The cell size is searched so that the
+    number of occupied cells is close to ``count``.
+
+    points : (N, 3) float ndarray, mm.  Returns (K,) int64 indices, K <= count.
+    """
+    points = np.asarray(points)
+    n = len(points)
+    if n <= count:
+        return np.arange(n)
+    rng = np.random.default_rng(seed)
+    order = rng.permutation(n)                 # random representative: first of each cell in this order
+    p = points[order]
+    span = np.ptp(p, axis=0)
+    area = max(float(np.sort(span)[1:].prod()), 1e-9)     # a surface: two largest extents
+    cell = np.sqrt(area / count)
+    for _ in range(8):
+        key = np.floor((p - p.min(0)) / cell).astype(np.int64)
+        key = (key[:, 0] * 1_000_003 + key[:, 1]) * 1_000_033 + key[:, 2]
+        _, first = np.unique(key, return_index=True)
+        if 0.85 * count <= len(first) <= count:
+            break
+        cell *= np.sqrt(len(first) / count)
+    if len(first) > count:
+        first = rng.choice(first, count, replace=False)
+    return np.sort(order[first])

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numba
 import numpy as np
 
@@ -30,11 +31,13 @@ class DenseOptions:
     smooth_radius_px : (rows, cols) half-size of the disparity regression window; (0, 0) disables it.
     edge_px : neighbours whose disparity differs more than this from the pixel's are other surfaces.
     min_weight : weights below this fraction of full confidence are clipped to it.
+    smooth_order : 1 (local plane) or 2 (local quadric, unbiased on curved surfaces).
     """
 
     peak_sine: float = 0.9
     max_gap_factor: float = 2.5
-    smooth_radius_px: tuple[int, int] = (4, 3)
+    smooth_radius_px: tuple[int, int] = (5, 4)
+    smooth_order: int = 2
     edge_px: float = 1.5
     min_weight: float = 0.1
 
@@ -279,69 +282,138 @@ def match_dense(phase_a: HalfPeriodPhase, crossings_b: Crossings, phase_b: HalfP
 
 
 @numba.njit(cache=True)
-def _smooth_kernel(d, wt, ry, rx, edge, out):
+def _smooth_kernel(d, wt, todo, ry, rx, edge, order, out):
+    # weighted least squares of a local polynomial (order 1: plane, 2: quadric) in a window;
+    # the fitted value at the centre replaces the pixel
     h, w = d.shape
+    nb = 3 if order == 1 else 6
+    A = np.zeros((nb, nb))
+    rhs = np.zeros(nb)
+    phi = np.zeros(nb)
     for y in range(h):
         for x in range(w):
             c = d[y, x]
-            if c != c:
+            if c != c or not todo[y, x]:
                 continue
-            s0 = 0.0
-            sx = 0.0
-            sy = 0.0
-            sxx = 0.0
-            sxy = 0.0
-            syy = 0.0
-            sd = 0.0
-            sdx = 0.0
-            sdy = 0.0
+            A[:, :] = 0.0
+            rhs[:] = 0.0
+            cnt = 0
             for yy in range(max(0, y - ry), min(h, y + ry + 1)):
-                dy = yy - y
+                dy = float(yy - y)
                 for xx in range(max(0, x - rx), min(w, x + rx + 1)):
                     v = d[yy, xx]
                     if v != v:
                         continue
-                    dx = xx - x
-                    # edge-aware: a neighbour beyond the slope-corrected edge threshold is another surface
+                    dx = float(xx - x)
+                    # edge-aware: a neighbour beyond the slope-tolerant threshold is another surface
                     if abs(v - c) > edge * (1.0 + 0.5 * abs(dx)):
                         continue
                     q = wt[yy, xx]
-                    s0 += q
-                    sx += q * dx
-                    sy += q * dy
-                    sxx += q * dx * dx
-                    sxy += q * dx * dy
-                    syy += q * dy * dy
-                    sd += q * v
-                    sdx += q * v * dx
-                    sdy += q * v * dy
-            if s0 <= 0:
+                    if q <= 0:
+                        continue
+                    phi[0] = 1.0
+                    phi[1] = dx
+                    phi[2] = dy
+                    if nb == 6:
+                        phi[3] = dx * dx
+                        phi[4] = dx * dy
+                        phi[5] = dy * dy
+                    for i in range(nb):
+                        qi = q * phi[i]
+                        rhs[i] += qi * v
+                        for j in range(i, nb):
+                            A[i, j] += qi * phi[j]
+                    cnt += 1
+            if cnt == 0:
                 continue
-            # weighted least-squares plane d = b0 + b1 dx + b2 dy; the value at the centre is b0
-            a00, a01, a02 = s0, sx, sy
-            a11, a12, a22 = sxx, sxy, syy
-            det = (a00 * (a11 * a22 - a12 * a12) - a01 * (a01 * a22 - a12 * a02) + a02 * (a01 * a12 - a11 * a02))
-            if abs(det) < 1e-9 * (s0 ** 3 + 1e-30):
-                out[y, x] = sd / s0
+            m = nb if cnt >= 3 * nb else (3 if cnt >= 9 else 1)
+            # Cholesky solve of the m x m normal equations (symmetric, upper triangle filled)
+            L = np.zeros((m, m))
+            okc = True
+            for i in range(m):
+                for j in range(i + 1):
+                    sacc = A[j, i]
+                    for k in range(j):
+                        sacc -= L[i, k] * L[j, k]
+                    if i == j:
+                        if sacc <= 1e-9 * A[0, 0]:
+                            okc = False
+                            break
+                        L[i, i] = np.sqrt(sacc)
+                    else:
+                        L[i, j] = sacc / L[j, j]
+                if not okc:
+                    break
+            if not okc:
+                out[y, x] = rhs[0] / A[0, 0]
                 continue
-            c00 = a11 * a22 - a12 * a12
-            c01 = -(a01 * a22 - a02 * a12)
-            c02 = a01 * a12 - a02 * a11
-            out[y, x] = (c00 * sd + c01 * sdx + c02 * sdy) / det
+            z = np.zeros(m)
+            for i in range(m):
+                sacc = rhs[i]
+                for k in range(i):
+                    sacc -= L[i, k] * z[k]
+                z[i] = sacc / L[i, i]
+            bsol = np.zeros(m)
+            for i in range(m - 1, -1, -1):
+                sacc = z[i]
+                for k in range(i + 1, m):
+                    sacc -= L[k, i] * bsol[k]
+                bsol[i] = sacc / L[i, i]
+            out[y, x] = bsol[0]
     return out
 
 
 def smooth_disparity(disparity: np.ndarray, weight: np.ndarray, radius_px: tuple[int, int],
-                     edge_px: float) -> np.ndarray:
-    """Edge-aware weighted local-plane regression of a disparity map.
+                     edge_px: float, order: int = 2) -> np.ndarray:
+    """Edge-aware weighted local-polynomial regression of a disparity map.
 
     disparity : (H, W) float64 px, NaN where invalid.  weight : (H, W) float, confidence.
-    radius_px : (rows, cols) half-window.  A plane (not a mean) keeps slanted surfaces unbiased
-    where the window is cut by an edge.  Returns (H, W) float64, NaN where the input is.
+    radius_px : (rows, cols) half-window.  order : 1 fits a plane, 2 a quadric.  A plane (not a
+    mean) keeps slanted surfaces unbiased where the window is cut by an edge; a quadric also keeps
+    curved ones (a sphere's sag inside the window) unbiased.  Returns (H, W) float64, NaN where the
+    input is.
     """
+    if order not in (1, 2):
+        raise ValueError(f"order must be 1 or 2, got {order}")
     ry, rx = int(radius_px[0]), int(radius_px[1])
     if ry == 0 and rx == 0:
         return disparity.copy()
-    out = np.full(disparity.shape, np.nan)
-    _smooth_kernel(np.asarray(disparity, np.float64), np.asarray(weight, np.float64), ry, rx, float(edge_px), out)
+    d = np.asarray(disparity, np.float64)
+    valid = np.isfinite(d)
+    out = np.full(d.shape, np.nan)
+    # interior pixels (whole window valid and free of jumps): the unweighted fit is a fixed linear
+    # filter (Savitzky-Golay), applied as three separable passes
+    win = (2 * rx + 1, 2 * ry + 1)
+    jump = np.zeros_like(valid)
+    with np.errstate(invalid="ignore"):
+        jump[:, 1:] |= np.abs(np.diff(d, axis=1)) > edge_px
+        jump[:, :-1] |= np.abs(np.diff(d, axis=1)) > edge_px
+        jump[1:, :] |= np.abs(np.diff(d, axis=0)) > edge_px
+        jump[:-1, :] |= np.abs(np.diff(d, axis=0)) > edge_px
+    good = (valid & ~jump).astype(np.uint8)
+    full = cv2.erode(good, np.ones((win[1], win[0]), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
+    if full.any():
+        fill = np.where(valid, d, 0.0)
+        total = np.zeros(d.shape)
+        for (kx, ky) in _sg_terms(ry, rx, order):
+            total += cv2.sepFilter2D(fill, cv2.CV_64F, kx, ky, borderType=cv2.BORDER_CONSTANT)
+        out[full] = total[full]
+    todo = valid & ~full
+    _smooth_kernel(d, np.asarray(weight, np.float64), todo, ry, rx, float(edge_px), int(order), out)
     return out
+
+
+def _sg_terms(ry: int, rx: int, order: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Separable pieces of the Savitzky-Golay centre kernel of a (2ry+1) x (2rx+1) window."""
+    xs = np.arange(-rx, rx + 1, dtype=np.float64)
+    ys = np.arange(-ry, ry + 1, dtype=np.float64)
+    X, Y = np.meshgrid(xs, ys)
+    cols = [np.ones_like(X), X, Y] + ([X * X, X * Y, Y * Y] if order == 2 else [])
+    Phi = np.stack([c.ravel() for c in cols], 1)
+    k = np.linalg.pinv(Phi)[0].reshape(Y.shape)  # centre value = k . window
+    # k = a + b x^2 + c y^2 (odd and cross terms vanish by symmetry): fit it exactly
+    basis = np.stack([np.ones(X.size), (X * X).ravel(), (Y * Y).ravel()], 1)
+    coef, *_ = np.linalg.lstsq(basis, k.ravel(), rcond=None)
+    one_x, one_y = np.ones_like(xs), np.ones_like(ys)
+    terms = [(coef[0] * one_x, one_y), (coef[1] * xs * xs, one_y), (coef[2] * one_x, ys * ys)]
+    return [(kx, ky) for kx, ky in terms if np.any(kx != 0)]

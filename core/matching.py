@@ -9,7 +9,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numba
 import numpy as np
 
@@ -57,8 +56,23 @@ def local_widths(c: Crossings) -> np.ndarray:
         d = np.diff(x)
         gr[:-1] = np.where(same, d, np.nan)
         gl[1:] = np.where(same, d, np.nan)
-    w = np.nanmean(np.stack([gl, gr]), axis=0) if n else np.zeros(0)
-    return np.nan_to_num(w, nan=0.0).astype(np.float32)
+    both = np.stack([gl, gr])
+    cnt = np.isfinite(both).sum(axis=0)
+    w = np.where(cnt > 0, np.nansum(both, axis=0) / np.maximum(cnt, 1), 0.0)
+    return w.astype(np.float32)
+
+
+def _bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    h, w = img.shape
+    x = np.clip(x, 0, w - 1.001)
+    y = np.clip(y, 0, h - 1.001)
+    x0 = x.astype(np.int64)
+    y0 = y.astype(np.int64)
+    fx = x - x0
+    fy = y - y0
+    top = img[y0, x0] * (1 - fx) + img[y0, x0 + 1] * fx
+    bot = img[y0 + 1, x0] * (1 - fx) + img[y0 + 1, x0 + 1] * fx
+    return top * (1 - fy) + bot * fy
 
 
 def texture_descriptors(white: np.ndarray, c: Crossings, widths: np.ndarray) -> np.ndarray:
@@ -71,21 +85,18 @@ def texture_descriptors(white: np.ndarray, c: Crossings, widths: np.ndarray) -> 
         return np.zeros((0, _OFFSETS_X.size * _OFFSETS_Y.size), np.float32)
     y = c.rows.astype(np.float32)
     hw = np.maximum(widths, 1.0)
-    sx = (c.x.astype(np.float32)[:, None, None] + _OFFSETS_X[None, None, :] * hw[:, None, None])
+    sx = (c.x.astype(np.float32)[:, None, None] + _OFFSETS_X[None, None, :] * hw[:, None, None]
+          + 0.0 * _OFFSETS_Y[None, :, None])
     sy = np.broadcast_to(y[:, None, None] + _OFFSETS_Y[None, :, None], sx.shape)
-    sx = np.ascontiguousarray(sx.reshape(-1, 1, 1), np.float32)
-    sy = np.ascontiguousarray(sy.reshape(-1, 1, 1), np.float32)
-    v = cv2.remap(white.astype(np.float32), sx, sy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    v = _bilinear(white.astype(np.float32, copy=False), sx.reshape(-1), sy.reshape(-1))
     v = v.reshape(len(c), -1)
     return (v / np.maximum(v.mean(axis=1, keepdims=True), 1e-3)).astype(np.float32)
 
 
 @numba.njit(cache=True)
-def _dp_rows(lx, lp, lrs, lw, lf, rx, rp, rrs, rw, rf, prior, occ, tex_s, wid_s, pri_s, dlo, dhi, match):
-    h = lrs.size - 1
+def _dp_rows(lx, lp, lrs, lw, lf, rx, rp, rrs, rw, rf, prior, occ, tex_s, wid_s, pri_s, dlo, dhi, rows, match):
     k = lf.shape[1]
-    big = 1e30
-    for y in range(h):
+    for y in rows:
         la, lb = lrs[y], lrs[y + 1]
         ra, rb = rrs[y], rrs[y + 1]
         n = lb - la
@@ -101,6 +112,8 @@ def _dp_rows(lx, lp, lrs, lw, lf, rx, rp, rrs, rw, rf, prior, occ, tex_s, wid_s,
             D[i, 0] = i * occ
             B[i, 0] = 1
             a = la + i - 1
+            xlo = lx[a] - dhi[a]
+            xhi = lx[a] - dlo[a]
             for j in range(1, m + 1):
                 best = D[i - 1, j] + occ
                 bb = 1
@@ -109,8 +122,8 @@ def _dp_rows(lx, lp, lrs, lw, lf, rx, rp, rrs, rw, rf, prior, occ, tex_s, wid_s,
                     best = t
                     bb = 2
                 b = ra + j - 1
-                d = lx[a] - rx[b]
-                if lp[a] == rp[b] and d >= dlo and d <= dhi:
+                # outside the disparity window only skips are possible: the cell stays cheap
+                if lp[a] == rp[b] and rx[b] >= xlo and rx[b] <= xhi:
                     tc = 0.0
                     for q in range(k):
                         tc += abs(lf[a, q] - rf[b, q])
@@ -141,12 +154,17 @@ def _dp_rows(lx, lp, lrs, lw, lf, rx, rp, rrs, rw, rf, prior, occ, tex_s, wid_s,
 
 
 def match_rows(left: Crossings, right: Crossings, white_left: np.ndarray, white_right: np.ndarray,
-               options: MatchOptions | None = None, prior_x_right: np.ndarray | None = None) -> np.ndarray:
+               options: MatchOptions | None = None, prior_x_right: np.ndarray | None = None,
+               disparity_window_px: tuple[np.ndarray, np.ndarray] | None = None,
+               rows: np.ndarray | None = None) -> np.ndarray:
     """Match left to right crossings, row by row.
 
     left, right : crossings of the two rectified views (same number of rows).
     white_left, white_right : (H, W) rectified white images (grey levels), for the texture cost.
     prior_x_right : optional (N_left,) float64 expected right column of each left crossing (NaN: none).
+    disparity_window_px : optional per-left-crossing (lo, hi) arrays of allowed ``x_left - x_right``,
+        intersected with ``options.disparity_range_px``.
+    rows : optional rows to match (default all); crossings of other rows stay unmatched.
     Returns (N_left,) int64: index into ``right`` of each left crossing's match, -1 where unmatched.
     """
     o = options or MatchOptions()
@@ -161,9 +179,15 @@ def match_rows(left: Crossings, right: Crossings, white_left: np.ndarray, white_
         raise ValueError(f"prior_x_right must have one value per left crossing ({len(left)}), got {prior.size}")
     match = np.full(len(left), -1, np.int64)
     lo, hi = o.disparity_range_px
+    dlo = np.full(len(left), float(lo))
+    dhi = np.full(len(left), float(hi))
+    if disparity_window_px is not None:
+        dlo = np.maximum(dlo, np.nan_to_num(np.asarray(disparity_window_px[0], np.float64), nan=-np.inf))
+        dhi = np.minimum(dhi, np.nan_to_num(np.asarray(disparity_window_px[1], np.float64), nan=np.inf))
+    rows = (np.arange(left.row_start.size - 1) if rows is None else np.asarray(rows, np.int64))
     return _dp_rows(left.x, left.polarity, left.row_start, lw, lf, right.x, right.polarity, right.row_start,
                     rw, rf, prior, o.occlusion_cost, o.texture_scale, o.width_scale, o.prior_scale,
-                    float(lo), float(hi), match)
+                    dlo, dhi, rows, match)
 
 
 def disparity_prior(left: Crossings, right: Crossings, match: np.ndarray, rows_radius: int = 12,
@@ -200,3 +224,42 @@ def _prior_kernel(x, rows, rs, disp, widths, rr, cw, out):
         if cnt >= 3:
             out[a] = x[a] - np.median(buf[:cnt])
     return out
+
+
+def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, white_right: np.ndarray,
+                    options: MatchOptions | None = None, coarse_rows: int = 160,
+                    window_widths: float = 3.0) -> np.ndarray:
+    """Match change-overs in three passes, coarse rows first, then every row near what they agree on.
+
+    1. Every few rows (about ``coarse_rows`` rows in all) with the full disparity range.
+    2. Every row, each crossing searched within ``window_widths`` local half-periods of the
+       disparity its coarse neighbours agree on (the median), with that position as a prior cost.
+    3. A match further than half a half-period from the median of its own neighbours is dropped.
+    Returns (N_left,) int64 partner index in ``right`` or -1.
+    """
+    o = options or MatchOptions()
+    h = left.row_start.size - 1
+    step = max(1, h // max(1, coarse_rows))
+    coarse = np.arange(step // 2, h, step)
+    m1 = match_rows(left, right, white_left, white_right, o, rows=coarse)
+    if (m1 >= 0).sum() < 20:
+        return match_rows(left, right, white_left, white_right, o)
+    prior = disparity_prior(left, right, m1, rows_radius=2 * step + 1)
+    hw = np.maximum(local_widths(left), 1.0)
+    ok1 = m1 >= 0
+    d1 = left.x[ok1] - right.x[m1[ok1]]
+    glo, ghi = np.percentile(d1, [0.5, 99.5])
+    pad = 4.0 * float(np.median(hw))
+    lo = np.full(len(left), glo - pad)
+    hi = np.full(len(left), ghi + pad)
+    has = np.isfinite(prior)
+    dp = left.x - prior
+    lo[has] = dp[has] - window_widths * hw[has]
+    hi[has] = dp[has] + window_widths * hw[has]
+    m2 = match_rows(left, right, white_left, white_right, o, prior_x_right=prior, disparity_window_px=(lo, hi))
+    prior2 = disparity_prior(left, right, m2)
+    ok = m2 >= 0
+    xr = right.x[np.maximum(m2, 0)]
+    bad = ok & np.isfinite(prior2) & (np.abs(xr - prior2) > 0.5 * hw)
+    m2[bad] = -1
+    return m2

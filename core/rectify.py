@@ -116,7 +116,7 @@ def compute_rectification(rig: Rig, size: tuple[int, int] | None = None) -> Rect
     if len(size) != 2 or min(size) <= 0:
         raise ValueError(f"size must be (width, height) > 0, got {size}")
     R1, R2, P1, P2, _Q, _r1, _r2 = cv2.stereoRectify(
-        rig.left.K, rig.left.dist, rig.right.K, rig.right.dist, rig.left.size, rig.R, rig.T,
+        rig.left.K, rig.left.dist, rig.right.K, rig.right.dist, rig.left.size, rig.R, rig.T.reshape(3, 1),
         flags=0, alpha=-1, newImageSize=size)
     if P2[0, 3] >= 0:
         raise ValueError("the right camera must sit to the right of the left one (T mostly along -x "

@@ -301,7 +301,7 @@ def synthetic_frame(face: SyntheticFace, cameras: dict[str, SyntheticCamera], in
     for name, cam in cameras.items():
         xyz, ab = face.render(cam, t)
         h, w = xyz.shape[:2]
-        valid = np.isfinite(xyz[..., 0]) & ~blank
+        valid = np.isfinite(xyz[..., 0]) & (not blank)
         C = cam.centre
         ray = xyz - C
         rng_mm = np.linalg.norm(ray, axis=-1, keepdims=True)

@@ -52,6 +52,8 @@ class CapturedImage:
     sequence : the camera's frame number (device frame id where the device has one).
     timestamp_ns : exposure time, device clock where ``timestamp_source == "device"``, else the host
     clock when the image arrived.  pixels : (H, W) or (H, W, 3) uint8/uint16 ndarray.
+    device_sequence : the camera's own frame number once the capture loop has relabelled
+    ``sequence`` with its own numbering (`tagged`); -1 before.
     """
 
     camera_id: str
@@ -60,6 +62,7 @@ class CapturedImage:
     timestamp_ns: int
     pixels: np.ndarray
     timestamp_source: str = "host"
+    device_sequence: int = -1
 
     def __post_init__(self) -> None:
         px = self.pixels
@@ -80,7 +83,7 @@ class CapturedImage:
     def tagged(self, *, pattern: str, sequence: int) -> "CapturedImage":
         """The same image, relabelled with the pattern and sequence the capture loop assigned."""
         return CapturedImage(self.camera_id, pattern, sequence, self.timestamp_ns, self.pixels,
-                             self.timestamp_source)
+                             self.timestamp_source, device_sequence=self.sequence)
 
 
 @runtime_checkable

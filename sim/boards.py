@@ -70,7 +70,11 @@ def _rodrigues(axis: np.ndarray, angle_rad: float) -> np.ndarray:
 
 
 class CameraRays:
-    """Pixel-centre rays of one camera: (H, W, 3) float64, normalised so that z = 1."""
+    """Pixel-centre rays of one camera.
+
+    xn, yn : (H, W) float64 normalised image coordinates (ray ``(xn, yn, 1)``) of each pixel centre.
+    jac : (H, W, 2, 2) float32, d(xn, yn) / d(pixel x, pixel y), for sub-pixel placement.
+    """
 
     def __init__(self, camera: CameraModel):
         w, h = camera.size
@@ -79,11 +83,23 @@ class CameraRays:
         n = cv2.undistortPoints(np.stack([u, v], -1).reshape(-1, 1, 2), camera.K, camera.dist, None, None, None,
                                 crit).reshape(h, w, 2)
         self.camera = camera
-        self.rays = np.concatenate([n, np.ones((h, w, 1))], axis=2)
+        self.xn = np.ascontiguousarray(n[..., 0])
+        self.yn = np.ascontiguousarray(n[..., 1])
+        jac = np.empty((h, w, 2, 2), np.float32)
+        jac[..., 0, 0] = np.gradient(self.xn, axis=1)
+        jac[..., 0, 1] = np.gradient(self.xn, axis=0)
+        jac[..., 1, 0] = np.gradient(self.yn, axis=1)
+        jac[..., 1, 1] = np.gradient(self.yn, axis=0)
+        self.jac = jac
         # Field of view in normalised coordinates, to reject points that lie outside the image
         # (where a polynomial distortion model may fold back into it).
         border = np.concatenate([n[0], n[-1], n[:, 0], n[:, -1]])
         self.fov = (border[:, 0].min(), border[:, 0].max(), border[:, 1].min(), border[:, 1].max())
+
+    @property
+    def rays(self) -> np.ndarray:
+        """(H, W, 3) float64 rays with z = 1."""
+        return np.stack([self.xn, self.yn, np.ones_like(self.xn)], axis=2)
 
     def project(self, X_cam: np.ndarray, margin_px: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """Pixels (N, 2) of camera-frame points X_cam (N, 3) and whether each is in view."""
@@ -183,7 +199,8 @@ class BoardSimulator:
                 return poses
             w, h = left.size
             px = np.array([rng.uniform(0.1, 0.9) * w, rng.uniform(0.1, 0.9) * h])
-            ray = self._rays["left"].rays[int(px[1]), int(px[0])]
+            cam = self._rays["left"]
+            ray = np.array([cam.xn[int(px[1]), int(px[0])], cam.yn[int(px[1]), int(px[0])], 1.0])
             P = ray * rng.uniform(*self.distance_mm)
             z_axis = (P - mid) / np.linalg.norm(P - mid)   # facing the rig: board z away from it
             x_axis = np.cross([0.0, 1.0, 0.0], z_axis)
@@ -222,58 +239,73 @@ class BoardSimulator:
         return px
 
     # ------------------------------------------------------------------ rendering
-    def render(self, camera: str, pose: BoardPose, rng: np.random.Generator | int | None = None) -> np.ndarray:
-        """(H, W) uint8 image of the board at ``pose`` seen by ``camera`` under white projection."""
+    def render(self, camera: str, pose: BoardPose, rng: np.random.Generator | int | None = None,
+               command: float = 1.0) -> np.ndarray:
+        """(H, W) uint8 image of the board at ``pose`` seen by ``camera``.
+
+        command : the uniform level the projector shows, 0..1 (1: white).
+        """
         rng = np.random.default_rng(rng)
         o = self.options
+        cam = self._rays[camera]
         Rc, Tc = self.sim_rig.pose(camera)
         Rcb = Rc @ pose.R
         p = Rc @ pose.t + Tc
         n = Rcb[:, 2]
-        d = self._rays[camera].rays
-        denom = d @ n
-        with np.errstate(divide="ignore", invalid="ignore"):
-            s = (n @ p) / denom
-        front = np.isfinite(s) & (s > 0)
-        X = d * np.where(front, s, np.nan)[..., None]
-        local = (X - p) @ Rcb  # board coordinates (u, v, ~0)
-        u, v = local[..., 0], local[..., 1]
+        # Board plane -> normalised image is the homography [r1 r2 p]; its inverse maps each pixel's
+        # ray to board coordinates (the poses keep the plane's horizon out of the image).
+        G = np.linalg.inv(np.stack([Rcb[:, 0], Rcb[:, 1], p], axis=1))
+        xn, yn = cam.xn, cam.yn
+        w_ = G[2, 0] * xn + G[2, 1] * yn + G[2, 2]
+        u = (G[0, 0] * xn + G[0, 1] * yn + G[0, 2]) / w_
+        v = (G[1, 0] * xn + G[1, 1] * yn + G[1, 2]) / w_
         refl = self._reflectance(u, v)
 
         # Supersample pixels where the print changes within the 3x3 neighbourhood.
-        code = np.where(front, refl, -1.0).astype(np.float32)
         k = np.ones((3, 3), np.uint8)
-        edge = (cv2.dilate(code, k) != cv2.erode(code, k)) & front
+        code = refl.astype(np.float32)
+        edge = cv2.dilate(code, k) != cv2.erode(code, k)
         if o.supersample > 1 and edge.any():
-            du_x, du_y = np.gradient(u, axis=1), np.gradient(u, axis=0)
-            dv_x, dv_y = np.gradient(v, axis=1), np.gradient(v, axis=0)
             ys, xs = np.nonzero(edge)
+            ue, ve, we = u[ys, xs], v[ys, xs], w_[ys, xs]
+            # d(u, v)/d(xn, yn) of the homography, chained with d(xn, yn)/d(pixel)
+            a = np.stack([(G[0, 0] - ue * G[2, 0]) / we, (G[0, 1] - ue * G[2, 1]) / we], axis=1)
+            b = np.stack([(G[1, 0] - ve * G[2, 0]) / we, (G[1, 1] - ve * G[2, 1]) / we], axis=1)
+            J = cam.jac[ys, xs].astype(np.float64)  # (N, 2, 2)
+            du = np.einsum("nk,nkj->nj", a, J)      # (N, 2): du/dpx, du/dpy
+            dv = np.einsum("nk,nkj->nj", b, J)
             m = o.supersample
             off = (np.arange(m) + 0.5) / m - 0.5
-            ox, oy = [a.ravel() for a in np.meshgrid(off, off)]
-            uu = u[ys, xs][:, None] + du_x[ys, xs][:, None] * ox + du_y[ys, xs][:, None] * oy
-            vv = v[ys, xs][:, None] + dv_x[ys, xs][:, None] * ox + dv_y[ys, xs][:, None] * oy
+            ox, oy = [c.ravel() for c in np.meshgrid(off, off)]
+            uu = ue[:, None] + du[:, :1] * ox + du[:, 1:] * oy
+            vv = ve[:, None] + dv[:, :1] * ox + dv[:, 1:] * oy
             refl[ys, xs] = self._reflectance(uu, vv).mean(axis=1)
-        refl = np.where(front, refl, o.background)
 
-        # White projection from the projector's centre: Lambertian, inverse-square fall-off.
+        # White projection from the projector's centre: Lambertian, inverse-square fall-off. The
+        # light varies slowly: evaluate it on a 4x coarser grid and interpolate.
         proj = self.sim_rig.projector
         L = Rc @ proj.centre + Tc
-        to_l = L - np.where(front[..., None], X, p)
+        xs_c, ys_c = xn[::4, ::4], yn[::4, ::4]
+        s_c = (n @ p) / (n[0] * xs_c + n[1] * ys_c + n[2])
+        X = np.stack([xs_c * s_c, ys_c * s_c, s_c], axis=2)
+        to_l = L - X
         r = np.linalg.norm(to_l, axis=2)
         cos = np.clip(-(to_l @ n) / r, 0.0, 1.0)  # light on the printed side (-n faces the rig)
-        irr = proj.response(1.0) * cos * (proj.reference_distance_mm / r) ** 2
-        irr = np.where(front, irr, 0.3)  # the background is lit too, dimly
-        img = o.exposure * refl * (o.ambient + irr) * 255.0
+        irr_c = (proj.response(command) * cos * (proj.reference_distance_mm / r) ** 2).astype(np.float32)
+        h, w = u.shape
+        irr = cv2.resize(irr_c, (w, h), interpolation=cv2.INTER_LINEAR)
+        sheet = refl != o.background
+        light = np.where(sheet, o.ambient + irr, o.ambient + 0.3)  # the background is lit dimly
+        img = (o.exposure * 255.0) * refl.astype(np.float32) * light
         if o.blur_sigma_px > 0:
             img = cv2.GaussianBlur(img, (0, 0), o.blur_sigma_px)
-        img = img + rng.normal(0.0, o.noise_sigma, img.shape)
+        img += rng.standard_normal(img.shape, dtype=np.float32) * np.float32(o.noise_sigma)
         return np.clip(np.round(img), 0, 255).astype(np.uint8)
 
     def _reflectance(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
         a = self._albedo(u, v)
         o = self.options
-        return np.where(np.isnan(a), o.background, o.black + (o.white - o.black) * np.nan_to_num(a))
+        return np.where(np.isnan(a), o.background, o.black + (o.white - o.black) * a)
 
     def render_views(self, n: int, seed: int = 0) -> tuple[list[BoardPose], list[dict[str, np.ndarray]]]:
         """``n`` random poses and, for each, ``{"left": image, "right": image}`` (seeded)."""
@@ -290,57 +322,143 @@ def ramp_levels(n: int = 17) -> np.ndarray:
     return np.unique(np.round(np.linspace(0, 255, n)).astype(int))
 
 
-def render_ramp(sim_rig: SimRig, levels: np.ndarray | None = None, *, seed: int = 0,
-                noise_sigma: float = 1.5, ambient: float = 0.1, exposure: float = 0.75,
-                blur_sigma_px: float = 1.0, wall_distance_mm: float | None = None) -> dict[int, dict[str, np.ndarray]]:
-    """The grey ramp as both cameras see it: level -> {"left": (H, W) uint8, "right": ...}.
+class RampWall:
+    """A matte wall facing the rig, lit by the projector: what the grey ramp is measured on.
 
-    A matte wall (albedo 0.6-0.9, smoothly varying) faces the rig at ``wall_distance_mm`` (default
-    the subject distance) through the subject point. The projector shows each uniform command
-    level through its true response; ambient light adds ``ambient`` of the projector's white.
+    The wall (albedo 0.6-0.9, smoothly varying, fixed to the wall) passes through the subject point
+    (or lies ``wall_distance_mm`` from the baseline's middle along that direction). The projector
+    lights it through its true response, only inside its frustum; ambient light adds ``ambient``
+    of the projector's white; ``blur_sigma_px`` softens the frustum's edge (defocus).
     """
-    if not isinstance(sim_rig, SimRig):
-        raise ValueError(f"sim_rig must be a SimRig, got {type(sim_rig).__name__}")
+
+    def __init__(self, sim_rig: SimRig, *, ambient: float = 0.1, exposure: float = 0.75,
+                 blur_sigma_px: float = 1.0, noise_sigma: float = 1.5, wall_distance_mm: float | None = None):
+        if not isinstance(sim_rig, SimRig):
+            raise ValueError(f"sim_rig must be a SimRig, got {type(sim_rig).__name__}")
+        self.sim_rig = sim_rig
+        self.ambient, self.exposure, self.noise_sigma = ambient, exposure, noise_sigma
+        proj = sim_rig.projector
+        mid = 0.5 * (-sim_rig.R.T @ sim_rig.T)
+        P0 = np.asarray(sim_rig.subject_point, np.float64)
+        if wall_distance_mm is not None:
+            if wall_distance_mm <= 0:
+                raise ValueError(f"wall_distance_mm must be > 0, got {wall_distance_mm}")
+            P0 = mid + (P0 - mid) / np.linalg.norm(P0 - mid) * wall_distance_mm
+        n_w = (P0 - mid) / np.linalg.norm(P0 - mid)  # wall normal, pointing away from the rig
+        self._geom: dict[str, np.ndarray] = {}
+        self._albedo: dict[str, np.ndarray] = {}
+        for cam in CAMERAS:
+            rays = CameraRays(sim_rig.camera(cam)).rays
+            Rc, Tc = sim_rig.pose(cam)
+            n = Rc @ n_w
+            p = Rc @ P0 + Tc
+            X_c = rays * ((n @ p) / (rays @ n))[..., None]
+            X_w = (X_c - Tc) @ Rc  # back to the left frame
+            pp = proj.project(X_w)
+            pw, ph = proj.size
+            lit = (pp[..., 0] > -0.5) & (pp[..., 0] < pw - 0.5) & (pp[..., 1] > -0.5) & (pp[..., 1] < ph - 0.5)
+            to_l = proj.centre - X_w
+            r = np.linalg.norm(to_l, axis=2)
+            cos = np.clip(-(to_l @ n_w) / r, 0, 1)
+            geom = lit * cos * (proj.reference_distance_mm / r) ** 2
+            if blur_sigma_px > 0:
+                geom = cv2.GaussianBlur(geom.astype(np.float64), (0, 0), blur_sigma_px)
+            e1 = np.cross([0.0, 1.0, 0.0], n_w)
+            e1 /= np.linalg.norm(e1)
+            e2 = np.cross(n_w, e1)
+            a, b = (X_w - P0) @ e1, (X_w - P0) @ e2
+            self._albedo[cam] = 0.75 + 0.08 * np.sin(a / 37.0) * np.cos(b / 53.0) + 0.05 * np.sin((a + b) / 91.0)
+            self._geom[cam] = geom
+
+    def render(self, camera: str, command: float, rng: np.random.Generator | int | None = None) -> np.ndarray:
+        """(H, W) uint8 image of the wall while the projector shows the uniform level ``command`` (0..1)."""
+        rng = np.random.default_rng(rng)
+        emitted = self.sim_rig.projector.response(command)
+        img = self.exposure * self._albedo[camera] * (self.ambient + emitted * self._geom[camera]) * 255.0
+        img = img + rng.normal(0.0, self.noise_sigma, img.shape)
+        return np.clip(np.round(img), 0, 255).astype(np.uint8)
+
+
+def render_ramp(sim_rig: SimRig, levels: np.ndarray | None = None, *, seed: int = 0,
+                **wall_kw) -> dict[int, dict[str, np.ndarray]]:
+    """The grey ramp as both cameras see it on a `RampWall`: level -> {"left": img, "right": img}."""
     levels = ramp_levels() if levels is None else np.asarray(levels, int)
     if levels.min() < 0 or levels.max() > 255:
         raise ValueError("ramp levels must be in 0..255")
+    wall = RampWall(sim_rig, **wall_kw)
     rng = np.random.default_rng(seed)
-    proj = sim_rig.projector
-    mid = 0.5 * (-sim_rig.R.T @ sim_rig.T)
-    P0 = np.asarray(sim_rig.subject_point, np.float64)
-    if wall_distance_mm is not None:
-        P0 = mid + (P0 - mid) / np.linalg.norm(P0 - mid) * wall_distance_mm
-    n_w = (P0 - mid) / np.linalg.norm(P0 - mid)  # wall normal, pointing away from the rig
-    out: dict[int, dict[str, np.ndarray]] = {int(lv): {} for lv in levels}
-    for cam in CAMERAS:
-        rays = CameraRays(sim_rig.camera(cam)).rays
-        Rc, Tc = sim_rig.pose(cam)
-        n = Rc @ n_w
-        p = Rc @ P0 + Tc
-        s = (n @ p) / (rays @ n)
-        X_c = rays * s[..., None]
-        X_w = (X_c - Tc) @ Rc  # back to the left frame
-        pp = proj.project(X_w)
-        pw, ph = proj.size
-        lit = (pp[..., 0] > -0.5) & (pp[..., 0] < pw - 0.5) & (pp[..., 1] > -0.5) & (pp[..., 1] < ph - 0.5)
-        to_l = proj.centre - X_w
-        r = np.linalg.norm(to_l, axis=2)
-        cos = np.clip(-(to_l @ n_w) / r, 0, 1)
-        geom = lit * cos * (proj.reference_distance_mm / r) ** 2
-        if blur_sigma_px > 0:  # projector and camera defocus soften the frustum's edge
-            geom = cv2.GaussianBlur(geom.astype(np.float64), (0, 0), blur_sigma_px)
-        # A wall with a gentle, smooth albedo pattern (fixed in the wall, seen by both cameras).
-        e1 = np.cross([0.0, 1.0, 0.0], n_w)
-        e1 /= np.linalg.norm(e1)
-        e2 = np.cross(n_w, e1)
-        a, b = (X_w - P0) @ e1, (X_w - P0) @ e2
-        albedo = 0.75 + 0.08 * np.sin(a / 37.0) * np.cos(b / 53.0) + 0.05 * np.sin((a + b) / 91.0)
-        for lv in levels:
-            emitted = proj.response(lv / 255.0)
-            img = exposure * albedo * (ambient + emitted * geom) * 255.0
-            img = img + rng.normal(0.0, noise_sigma, img.shape)
-            out[int(lv)][cam] = np.clip(np.round(img), 0, 255).astype(np.uint8)
-    return out
+    return {int(lv): {cam: wall.render(cam, lv / 255.0, rng) for cam in CAMERAS} for lv in levels}
+
+
+# ----------------------------------------------------------------------------- live (sim devices)
+def _command_of(shown) -> float:
+    """The uniform command level (0..1) of what the projector shows: a pattern name or an image."""
+    if isinstance(shown, str):
+        return {"white": 1.0, "black": 0.0}.get(shown, 0.5)
+    return float(np.mean(shown)) / 255.0
+
+
+class CalibrationScene:
+    """A renderer for ``fringescan.sim.devices.SimCameraPair``: an operator's calibration session.
+
+    ``render_images(t_frames, shown) -> {"left": img, "right": img}``. In ``mode == "board"`` the
+    board holds each of ``n_poses`` random poses for ``hold_frames`` scene frames, then moves to
+    the next over ``move_frames`` (a view grabbed then is blurred by motion in a real camera and
+    here simply shows an intermediate pose); after the last pose it starts over. In
+    ``mode == "ramp"`` the cameras see the `RampWall`. Lighting follows what the projector shows.
+    """
+
+    def __init__(self, sim_rig: SimRig, board: Board, *, n_poses: int = 20, seed: int = 0,
+                 hold_frames: float = 3.0, move_frames: float = 1.0, options: ViewOptions | None = None):
+        if hold_frames <= 0 or move_frames < 0:
+            raise ValueError("hold_frames must be > 0 and move_frames >= 0")
+        self.sim = BoardSimulator(sim_rig, board, options)
+        self.poses = self.sim.random_poses(n_poses, seed)
+        self.hold, self.move = float(hold_frames), float(move_frames)
+        self.seed = seed
+        self.mode = "board"
+        self._wall: RampWall | None = None
+        self._renders = 0
+
+    def pose_at(self, t_frames: float) -> BoardPose:
+        cycle = self.hold + self.move
+        k, f = divmod(float(t_frames), cycle)
+        i = int(k) % len(self.poses)
+        a = self.poses[i]
+        if f <= self.hold:
+            return a
+        b = self.poses[(i + 1) % len(self.poses)]
+        w = (f - self.hold) / self.move
+        rvec, _ = cv2.Rodrigues(b.R @ a.R.T)
+        R = cv2.Rodrigues(rvec * w)[0] @ a.R
+        return BoardPose(R, (1 - w) * a.t + w * b.t)
+
+    def render_images(self, t_frames: float, shown) -> dict[str, np.ndarray]:
+        rng = np.random.default_rng((self.seed, self._renders))
+        self._renders += 1
+        command = _command_of(shown)
+        if self.mode == "ramp":
+            if self._wall is None:
+                self._wall = RampWall(self.sim.sim_rig, noise_sigma=self.sim.options.noise_sigma)
+            return {c: self._wall.render(c, command, rng) for c in CAMERAS}
+        pose = self.pose_at(t_frames)
+        return {c: self.sim.render(c, pose, rng, command) for c in CAMERAS}
+
+
+def open_sim_devices(sim_rig: SimRig, board: Board, *, seed: int = 0, n_poses: int = 20, **scene_kw):
+    """Simulated projector and cameras watching a `CalibrationScene`.
+
+    Returns (projector, {"left": camera, "right": camera}, scene); the devices are not started.
+    """
+    from fringescan.sim.devices import SimCameraPair, SimClock, SimProjector, SimTiming
+
+    scene = CalibrationScene(sim_rig, board, n_poses=n_poses, seed=seed, **scene_kw)
+    clock = SimClock()
+    timing = SimTiming()
+    projector = SimProjector(sim_rig.projector, clock, timing)
+    pair = SimCameraPair(scene, projector, clock, timing, seed=seed,
+                         sizes={"left": sim_rig.left.size, "right": sim_rig.right.size})
+    return projector, dict(pair.cameras), scene
 
 
 # --------------------------------------------------------------------------------- writing files

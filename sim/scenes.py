@@ -68,7 +68,8 @@ class PlaneScene:
         rng = np.random.default_rng([self.seed, 11])
         tilt = self.tilt_deg if self.tilt_deg is not None else (8.0 + rng.uniform(-4, 4), -12.0 + rng.uniform(-5, 5))
         R = _facing_rotation(self.rig) @ rotation_xyz(math.radians(tilt[0]), math.radians(tilt[1]), 0.0)
-        n = 16
+        # fine enough (5 mm cells, ~20 px at 1600x1200) for the renderer's per-vertex lens distortion
+        n = int(np.ceil(max(self.width_mm, self.height_mm) / 5.0))
         s, t = np.meshgrid(np.linspace(0, 1, n + 1), np.linspace(0, 1, n + 1))
         local = np.stack([(s - 0.5) * self.width_mm, (t - 0.5) * self.height_mm, np.zeros_like(s)], -1).reshape(-1, 3)
         verts = local @ R.T + self.rig.subject_point

@@ -50,10 +50,11 @@ def make_rig(size=(400, 300), baseline_mm=180.0, toe_in_deg=7.0, period_cam_px=1
     f = 1.22 * w
     K = np.array([[f, 0, w / 2 - 0.5 + 3.0], [0, f * 1.001, h / 2 - 0.5 - 2.0], [0, 0, 1]])
     target = np.array([baseline_mm / 2, 0.0, z_mm])
-    Rl = look_at(np.zeros(3), np.array([baseline_mm / 2 * np.tan(np.radians(toe_in_deg)) / np.tan(np.radians(toe_in_deg) + 1e-12) * 0 + z_mm * np.tan(np.radians(toe_in_deg)), 0, z_mm]))
+    tan = np.tan(np.radians(toe_in_deg))
+    Rl = look_at(np.zeros(3), np.array([z_mm * tan, 0.0, z_mm]))
     # world frame = left camera frame: express everything relative to the left camera
     Cr = np.array([baseline_mm, 0.0, 0.0])
-    Rr_world = look_at(Cr, np.array([baseline_mm - z_mm * np.tan(np.radians(toe_in_deg)), 0.0, z_mm]))
+    Rr_world = look_at(Cr, np.array([baseline_mm - z_mm * tan, 0.0, z_mm]))
     Rr = Rr_world @ Rl.T  # right relative to left, left frame rotated by Rl from the "rig" frame
     Cr_left = Rl @ Cr
     T = -Rr @ Cr_left

@@ -1,0 +1,127 @@
+"""`fringescan bench spatial`: speed, memory and accuracy of the spatial reconstruction on simulated
+sessions, next to OpenCV's StereoSGBM on the same rectified images with the same scoring."""
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+
+# (name, scene, simulate keywords): the issue's cases
+CASES = (
+    ("plane", "plane", {}),
+    ("sphere", "sphere", {}),
+    ("head", "head", {}),
+    ("hard-head", "head", {"gamma": 2.2, "measured_response": True, "ambient": 0.35, "read_noise_dn": 3.0,
+                           "period_camera_px": 14.0}),
+)
+
+
+def _simulate(scene: str, out: Path, size, frames: int, seed: int, kw: dict) -> Path:
+    from fringescan.sim import simulate
+    from fringescan.sim.render import RenderOptions
+    from fringescan.sim.rig import SimRig
+
+    rig_kw = {k: kw[k] for k in ("gamma", "period_camera_px") if k in kw}
+    opt_kw = {k: kw[k] for k in ("ambient", "read_noise_dn") if k in kw}
+    rig = SimRig.default(size=tuple(size), **rig_kw)
+    options = RenderOptions(seed=seed, **opt_kw)
+    return simulate(scene, out, frames=frames, seed=seed, rig=rig, options=options,
+                    measured_response=kw.get("measured_response", False), progress=False)
+
+
+def sgbm_points(result, frame, rig, num_disp_px: int | None = None) -> tuple[np.ndarray, float]:
+    """StereoSGBM on the same rectified positive-fringe images, restricted to the region our pipeline
+    reconstructed (its left map's valid pixels); returns (points (N, 3) mm, milliseconds)."""
+    import cv2
+
+    from fringescan.core.fringes import gray
+    from fringescan.core.rectify import rectify_image
+
+    rect = result.rectification
+    L = rectify_image(rect, "left", frame.left.pos)
+    R = rectify_image(rect, "right", frame.right.pos)
+    L8 = np.clip(gray(L) / max(1.0, float(gray(L).max())) * 255, 0, 255).astype(np.uint8)
+    R8 = np.clip(gray(R) / max(1.0, float(gray(R).max())) * 255, 0, 255).astype(np.uint8)
+    disp = result.disparity["left"]
+    ok = np.isfinite(disp)
+    off = rect.cx_left - rect.cx_right
+    # search range from our own disparities (SGBM gets the same prior knowledge of depth)
+    dmin = int(np.floor(np.nanpercentile(disp[ok], 0.5))) - 16
+    dmax = int(np.ceil(np.nanpercentile(disp[ok], 99.5))) + 16
+    nd = int(np.ceil((dmax - dmin) / 16.0) * 16) if num_disp_px is None else num_disp_px
+    bs = 5
+    t0 = time.perf_counter()
+    sg = cv2.StereoSGBM_create(minDisparity=dmin, numDisparities=nd, blockSize=bs, P1=8 * bs * bs,
+                               P2=32 * bs * bs, uniquenessRatio=5, speckleWindowSize=100, speckleRange=2,
+                               mode=cv2.STEREO_SGBM_MODE_SGBM)
+    d = sg.compute(L8, R8).astype(np.float32) / 16.0
+    ms = 1e3 * (time.perf_counter() - t0)
+    valid = (d > dmin) & ok
+    ys, xs = np.nonzero(valid)
+    pts = rect.triangulate(xs.astype(float), xs - d[valid].astype(float), ys.astype(float))
+    del off
+    return pts[np.all(np.isfinite(pts), axis=1)], ms
+
+
+def run(args: argparse.Namespace) -> None:
+    import resource
+
+    from fringescan.reconstruction import reconstruct_frame
+    from fringescan.session import SessionReader
+    from fringescan.sim.metrics import (completeness, score_against_truth, score_distances,
+                                        visible_lit_truth_points)
+    from fringescan.sim.truth import Truth
+
+    size = tuple(args.size)
+    frames = max(1, int(args.frames))
+    cases = [c for c in CASES if not getattr(args, "cases", None) or c[0] in args.cases]
+    print(f"spatial reconstruction, {size[0]}x{size[1]}, {frames} frame(s) per case, seed {args.seed}")
+    with tempfile.TemporaryDirectory(prefix="fringescan-bench-") as tmp:
+        for name, scene, kw in cases:
+            out = Path(tmp) / name
+            t0 = time.perf_counter()
+            session = _simulate(scene, out, size, frames, args.seed, kw)
+            sim_s = time.perf_counter() - t0
+            reader = SessionReader(session)
+            truth = Truth(out / "truth")
+            reconstruct_frame(reader.rig, reader.read_frame(reader.indices[0]), session_meta=reader.meta)  # warm-up (JIT)
+            stage_ms: dict[str, list[float]] = {}
+            for index in reader.indices:
+                frame = reader.read_frame(index)
+                tracemalloc.start()
+                res = reconstruct_frame(reader.rig, frame, session_meta=reader.meta)
+                _, peak = tracemalloc.get_traced_memory()
+                tracemalloc.stop()
+                for k, v in res.timings_ms.items():
+                    stage_ms.setdefault(k, []).append(v)
+                score, extras = score_against_truth(res.cloud.points, truth, index)
+                sparse_score, _ = score_against_truth(res.sparse, truth, index)
+                surf = visible_lit_truth_points(truth, index)
+                comp = completeness(res.cloud.points, surf)
+                axis_err = (res.axis.angle_to(truth.projector.axis_direction) if res.axis is not None else float("nan"))
+                sg_pts, sg_ms = sgbm_points(res, frame, reader.rig)
+                sg_score, sg_extras = score_against_truth(sg_pts, truth, index)
+                sg_comp = completeness(sg_pts, surf)
+                print(f"[{name}] frame {index}: sparse {len(res.sparse)}, dense {len(res.cloud)} "
+                      f"(ratio {res.dense_to_sparse_ratio:.1f}), ROI {res.timings_ms and ''}"
+                      f"simulated in {sim_s:.1f} s")
+                print(f"  ours  : {score.line()}  signed {score.signed_mean:+.4f}  completeness "
+                      f"{100 * comp:.2f}%  {res.timings_ms['total']:.0f} ms  peak numpy mem {peak / 2**20:.0f} MiB")
+                print(f"  sparse: {sparse_score.line()}")
+                if extras:
+                    print("  sphere: " + ", ".join(f"{k} {v:+.4f}" for k, v in extras.items()))
+                print(f"  axis  : {axis_err:.5f} rad from truth" + (f" ({res.axis.n_planes} fringe planes)"
+                                                                    if res.axis is not None else ""))
+                print(f"  SGBM  : {sg_score.line()}  completeness {100 * sg_comp:.2f}%  {sg_ms:.0f} ms"
+                      + (f"  radius err {sg_extras.get('radius_error_mm', float('nan')):+.4f}" if sg_extras else ""))
+                if res.warnings:
+                    print("  warnings: " + "; ".join(res.warnings))
+            med = {k: float(np.median(v)) for k, v in stage_ms.items()}
+            print(f"  [{name}] median ms per stage: " + " ".join(f"{k}={v:.1f}" for k, v in med.items()))
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"peak RSS of this process {rss:.0f} MiB")
+    del score_distances

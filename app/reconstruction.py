@@ -1,0 +1,260 @@
+"""Spatial reconstruction of one stereo frame (paper sections 2-4): sparse, axis, dense, fused.
+
+``reconstruct_frame(rig, frame)`` runs every stage of ``fringescan.core`` in order and times each
+one; it never raises on a frame it cannot reconstruct (black, saturated, no fringes): it returns
+an empty cloud and says why in ``warnings``.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .core.axis import ProjectorAxis, estimate_axis, link_fringe_curves
+from .core.dense import DenseOptions, half_period_phase, match_dense, smooth_disparity
+from .core.fringes import Crossings, fringe_maps, find_crossings, sine_lut_from_response
+from .core.fusion import fuse_maps, remove_outliers
+from .core.localize import region_of_interest
+from .core.matching import MatchOptions, match_crossings
+from .core.records import DenseMaps, PointCloud, StereoFrame
+from .core.rectify import Rectification, compute_rectification, rectified_valid, rectify_image
+from .core.rig import Rig
+
+
+@dataclass(frozen=True)
+class ReconstructionOptions:
+    """Everything the spatial reconstruction can be told.
+
+    depth_range_mm : (near, far) depths accepted for matches, mm (only bounds the search).
+    min_modulation : fringe modulation ``Ia`` (grey levels) below which pixels are not decoded.
+    use_face : localise the face on the white image (else: the well-modulated region only).
+    linearise : "auto" (use rig.response_lut unless the session says the patterns were
+        pre-compensated), True, or False.
+    prior_pass : match coarse rows first, then every row near the disparity they agree on.
+    coarse_rows : about how many rows the first matching pass uses.
+    dense : bool, compute the intra-fringe dense maps (else the cloud is the sparse one).
+    """
+
+    depth_range_mm: tuple[float, float] = (150.0, 4000.0)
+    min_modulation: float = 4.0
+    use_face: bool = True
+    linearise: str | bool = "auto"
+    prior_pass: bool = True
+    coarse_rows: int = 160
+    dense: bool = True
+    match: MatchOptions = field(default_factory=MatchOptions)
+    dense_options: DenseOptions = field(default_factory=DenseOptions)
+
+    def __post_init__(self) -> None:
+        near, far = self.depth_range_mm
+        if not 0 < near < far:
+            raise ValueError(f"depth_range_mm must be (near, far) with 0 < near < far, got {self.depth_range_mm}")
+        if self.linearise not in ("auto", True, False):
+            raise ValueError(f"linearise must be 'auto', True or False, got {self.linearise!r}")
+
+
+@dataclass(frozen=True, eq=False)
+class FrameResult:
+    """The reconstruction of one frame.
+
+    cloud : fused, cleaned dense cloud (world = left camera frame, mm).
+    maps : {"left", "right"}: DenseMaps on each camera's rectified grid (see ``rectification``).
+    sparse : (N, 3) float32 mm, triangulated matched change-overs.
+    axis : estimated projector axis, or None when too few fringe planes were found.
+    rectification : the rectifying transforms (maps, projection matrices) of this rig.
+    timings_ms : per-stage wall time.  warnings : what went wrong, in words.
+    disparity : {"left", "right"}: (H, W) float64 cleaned disparity ``x_left - x_right``, px.
+    """
+
+    index: int
+    cloud: PointCloud
+    maps: dict[str, DenseMaps]
+    sparse: np.ndarray
+    axis: ProjectorAxis | None
+    timings_ms: dict[str, float]
+    warnings: list[str]
+    rectification: Rectification | None = None
+    disparity: dict[str, np.ndarray] = field(default_factory=dict)
+
+    @property
+    def dense_to_sparse_ratio(self) -> float:
+        return len(self.cloud) / max(1, len(self.sparse))
+
+
+_RECT_CACHE: list[tuple[Rig, Rectification]] = []
+
+
+def rectification_for(rig: Rig) -> Rectification:
+    """The rig's rectification, computed once per Rig object (kept for the last 4 rigs)."""
+    for r, rect in _RECT_CACHE:
+        if r is rig:
+            return rect
+    rect = compute_rectification(rig)
+    _RECT_CACHE.append((rig, rect))
+    del _RECT_CACHE[:-4]
+    return rect
+
+
+class _Clock:
+    def __init__(self) -> None:
+        self.t = time.perf_counter()
+        self.ms: dict[str, float] = {}
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        self.ms[name] = self.ms.get(name, 0.0) + 1e3 * (now - self.t)
+        self.t = now
+
+
+def _texture_rgb(img: np.ndarray) -> np.ndarray:
+    a = np.asarray(img)
+    if a.dtype == np.uint16:
+        a = (a >> 8).astype(np.uint8)
+    if a.ndim == 2:
+        a = np.repeat(a[..., None], 3, axis=2)
+    return a
+
+
+def _empty(index: int, rect, clock: _Clock, warnings: list[str], shape=None) -> FrameResult:
+    maps = {}
+    if shape is not None:
+        h, w = shape
+        for cam in ("left", "right"):
+            maps[cam] = DenseMaps(np.full((h, w, 3), np.nan, np.float32), np.zeros((h, w, 3), np.uint8),
+                                  np.zeros((h, w), bool))
+    clock.ms["total"] = sum(clock.ms.values())
+    return FrameResult(index, PointCloud.empty(), maps, np.zeros((0, 3), np.float32), None, clock.ms,
+                       warnings, rect)
+
+
+def _restrict(c: Crossings, keep: np.ndarray) -> tuple[Crossings, np.ndarray]:
+    idx = np.flatnonzero(keep)
+    rows = c.rows[idx]
+    rs = np.searchsorted(rows, np.arange(c.row_start.size), side="left").astype(np.int64)
+    return Crossings(c.x[idx], c.polarity[idx], rs, c.slope[idx]), idx
+
+
+def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptions | None = None,
+                      session_meta: dict | None = None) -> FrameResult:
+    """Reconstruct one stereo frame.
+
+    rig : the calibrated rig (rig.json).  frame : both cameras' raw triplets.
+    session_meta : session.json (optional); only its ``precompensated`` flag is read, never the period.
+    """
+    o = options or ReconstructionOptions()
+    if not isinstance(rig, Rig):
+        raise ValueError(f"rig must be a Rig, got {type(rig).__name__}")
+    if not isinstance(frame, StereoFrame):
+        raise ValueError(f"frame must be a StereoFrame, got {type(frame).__name__}")
+    for cam, tri in (("left", frame.left), ("right", frame.right)):
+        want = getattr(rig, cam).size
+        if tri.size != want:
+            raise ValueError(f"frame {frame.index}: {cam} images are {tri.size[0]}x{tri.size[1]}, "
+                             f"rig.json says {want[0]}x{want[1]}")
+    clock = _Clock()
+    warnings: list[str] = []
+    rect = rectification_for(rig)
+    clock.lap("rectify_setup")
+
+    # --- rectify and decode the fringes
+    views = {}
+    sine_lut = None
+    meta = session_meta or {}
+    pre = bool(meta.get("precompensated", meta.get("projector", {}).get("precompensated", False))
+               if isinstance(meta.get("projector", {}), dict) else meta.get("precompensated", False))
+    if rig.response_lut is not None and (o.linearise is True or (o.linearise == "auto" and not pre)):
+        sine_lut = sine_lut_from_response(rig.response_lut)
+    for cam in ("left", "right"):
+        tri = getattr(frame, cam)
+        r = {k: rectify_image(rect, cam, v) for k, v in tri.items()}
+        views[cam] = (r, rectified_valid(rect, cam, getattr(rig, cam).size))
+    clock.lap("rectify")
+    fms, regions = {}, {}
+    for cam in ("left", "right"):
+        r, inside = views[cam]
+        fm = fringe_maps(r["pos"], r["neg"], r["white"], sine_lut)
+        fms[cam] = fm
+    clock.lap("phase")
+    for cam in ("left", "right"):
+        r, inside = views[cam]
+        regions[cam] = region_of_interest(fms[cam].white, np.where(inside, fms[cam].modulation, 0),
+                                          use_face=o.use_face, min_modulation=o.min_modulation)
+    clock.lap("localize")
+    h, w = rect.size[1], rect.size[0]
+    if any(regions[c].method == "empty" for c in regions):
+        warnings.append(f"frame {frame.index}: no fringes found (image black, saturated or unlit)")
+        return _empty(frame.index, rect, clock, warnings, (h, w))
+
+    # --- sparse: change-overs, row matching, triangulation
+    cross = {c: find_crossings(fms[c], regions[c].mask, min_modulation=o.min_modulation) for c in fms}
+    clock.lap("crossings")
+    if min(len(cross["left"]), len(cross["right"])) < 10:
+        warnings.append(f"frame {frame.index}: too few fringe change-overs "
+                        f"({len(cross['left'])} left, {len(cross['right'])} right)")
+        return _empty(frame.index, rect, clock, warnings, (h, w))
+    near, far = o.depth_range_mm
+    f, B = rect.focal_px, rect.baseline_mm
+    off = rect.cx_left - rect.cx_right
+    mo = MatchOptions(o.match.occlusion_cost, o.match.texture_scale, o.match.width_scale, o.match.prior_scale,
+                      (f * B / far + off, f * B / near + off))
+    match = match_crossings(cross["left"], cross["right"], fms["left"].white, fms["right"].white, mo,
+                            coarse_rows=o.coarse_rows if o.prior_pass else 10 ** 9)
+    clock.lap("matching")
+    ok = match >= 0
+    if ok.sum() < 10:
+        warnings.append(f"frame {frame.index}: no left/right fringe matches")
+        return _empty(frame.index, rect, clock, warnings, (h, w))
+    rows_l = cross["left"].rows
+    sparse_all = rect.triangulate(cross["left"].x, cross["right"].x[np.maximum(match, 0)], rows_l)
+    sparse_all[~ok] = np.nan
+    sparse = sparse_all[ok].astype(np.float32)
+    clock.lap("triangulate")
+
+    # --- projector axis from the fringe curves
+    labels = link_fringe_curves(cross["left"].x, cross["left"].polarity, cross["left"].row_start)
+    axis = estimate_axis(sparse_all, labels, min_extent_mm=max(5.0, 0.02 * float(np.ptp(sparse[:, 1]))))
+    if axis is None:
+        warnings.append(f"frame {frame.index}: projector axis not estimated (too few fringe planes)")
+    clock.lap("axis")
+    if not o.dense:
+        cols = np.full((len(sparse), 3), 255, np.uint8)
+        clock.ms["total"] = sum(clock.ms.values())
+        return FrameResult(frame.index, PointCloud(sparse, cols, np.full(len(sparse), 2, np.uint8)), {}, sparse,
+                           axis, clock.ms, warnings, rect)
+
+    # --- dense: intra-fringe phase, matched both ways, smoothed, triangulated
+    do = o.dense_options
+    ph = {c: half_period_phase(fms[c].sine, cross[c], do) for c in fms}
+    clock.lap("dense_phase")
+    inv = np.full(len(cross["right"]), -1, np.int64)
+    inv[match[ok]] = np.flatnonzero(ok)
+    xr_of_l, w_l = match_dense(ph["left"], cross["right"], ph["right"], match)
+    xl_of_r, w_r = match_dense(ph["right"], cross["left"], ph["left"], inv)
+    clock.lap("dense_match")
+    xs = np.arange(w, dtype=np.float64)[None, :]
+    ys = np.arange(h, dtype=np.float64)[:, None]
+    disp_l = remove_outliers(xs - xr_of_l)
+    disp_r = remove_outliers(xl_of_r - xs)
+    disp_l = smooth_disparity(disp_l, w_l, do.smooth_radius_px, do.edge_px, do.smooth_order)
+    disp_r = smooth_disparity(disp_r, w_r, do.smooth_radius_px, do.edge_px, do.smooth_order)
+    clock.lap("dense_smooth")
+    maps = {}
+    for cam, disp in (("left", disp_l), ("right", disp_r)):
+        if cam == "left":
+            xyz = rect.triangulate(xs, xs - disp, ys)
+        else:
+            xyz = rect.triangulate(xs + disp, xs, ys)
+        z = xyz[..., 2]
+        with np.errstate(invalid="ignore"):
+            valid = np.isfinite(z) & (rect.to_rect(np.nan_to_num(xyz))[..., 2] > near)
+        xyz = xyz.astype(np.float32)
+        xyz[~valid] = np.nan
+        tex = _texture_rgb(views[cam][0]["white"])
+        maps[cam] = DenseMaps(xyz, tex, valid)
+    clock.lap("dense_triangulate")
+    cloud = fuse_maps(maps, xs + disp_r)
+    clock.lap("fusion")
+    clock.ms["total"] = sum(clock.ms.values())
+    return FrameResult(frame.index, cloud, maps, sparse, axis, clock.ms, warnings, rect,
+                       {"left": disp_l, "right": disp_r})

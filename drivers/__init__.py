@@ -1,0 +1,1 @@
+"""Device drivers: projector windows and cameras behind small protocols (see base.py)."""
