@@ -66,10 +66,10 @@ def find_pairs(folder: str | Path) -> list[tuple[str, Path, Path]]:
             found.setdefault(m.group(2), {})[m.group(1).lower()] = p
     if not found:
         raise ValueError(f"{folder}: no board views (expected left_NNN.png and right_NNN.png pairs)")
-    lonely = sorted(f"{side}_{n}.png" for n, d in found.items() for side in ("left", "right") if side not in d)
+    lonely = sorted(f"{d[have].name} has no {other}_{n}.png" for n, d in found.items()
+                    for have, other in (("left", "right"), ("right", "left")) if have in d and other not in d)
     if lonely:
-        raise ValueError(f"{folder}: images without their pair: {', '.join(lonely[:5])}"
-                         + (" ..." if len(lonely) > 5 else ""))
+        raise ValueError(f"{folder}: unpaired images: {'; '.join(lonely[:5])}" + (" ..." if len(lonely) > 5 else ""))
     return [(n, found[n]["left"], found[n]["right"]) for n in sorted(found, key=lambda s: (int(s), s))]
 
 
@@ -264,6 +264,7 @@ class LiveCalibrator:
         """Grab until ``views`` views are accepted; returns their detections."""
         o = self.options
         self.projector.white()
+        _settle(self.projector, 0.05)
         state = LiveState(coverage={})
         previous: dict[str, Detection | None] = {"left": None, "right": None}
         while len(self.accepted) < o.views:
@@ -328,12 +329,24 @@ class LiveCalibrator:
                     raise OSError(f"{out / f'{name}_{i:03d}.png'}: could not write the image")
 
 
+def _settle(projector, settle_s: float) -> None:
+    """Wait for the shown image to reach full light (display latency), on the devices' clock."""
+    clock = getattr(projector, "clock", None)
+    if clock is not None and hasattr(clock, "sleep"):
+        clock.sleep(settle_s)
+    else:
+        import time
+        time.sleep(settle_s)
+
+
 def measure_ramp_live(projector, cameras: dict, levels: Sequence[int], *, timeout_s: float = 2.0,
-                      average: int = 2) -> dict[int, dict[str, np.ndarray]]:
+                      average: int = 2, settle_s: float = 0.05, discard: int = 1) -> dict[int, dict[str, np.ndarray]]:
     """Show each uniform grey level and grab it with both cameras (mean of ``average`` grabs).
 
-    projector must accept custom images: ``load(name, image)`` then ``show(name)`` (the simulated
-    projector and the window driver do).
+    After each change it waits ``settle_s`` and throws away ``discard`` grabs, so that no image
+    mixes two levels (a display's latency, a camera's queued frame). The projector must accept
+    custom images: ``load(name, image)`` then ``show(name)`` (the simulated projector and the
+    window driver do).
     """
     if not hasattr(projector, "load"):
         raise ValueError(f"projector {type(projector).__name__} cannot show custom grey levels (no load())")
@@ -343,16 +356,18 @@ def measure_ramp_live(projector, cameras: dict, levels: Sequence[int], *, timeou
         name = f"ramp_{int(lv):03d}"
         projector.load(name, np.full((h, w), int(lv), np.uint8))
         projector.show(name, timeout_s=timeout_s)
+        _settle(projector, settle_s)
         acc: dict[str, list[np.ndarray]] = {n: [] for n in cameras}
         dtypes: dict[str, np.dtype] = {}
-        for _ in range(max(1, average)):
+        for k in range(discard + max(1, average)):
             for cam in cameras.values():
                 if cam.supports_software_trigger:
                     cam.trigger()
             for n, cam in cameras.items():
                 px = cam.grab(timeout_s=timeout_s).pixels
-                dtypes[n] = px.dtype
-                acc[n].append(px.astype(np.float64))
+                if k >= discard:
+                    dtypes[n] = px.dtype
+                    acc[n].append(px.astype(np.float64))
         # Keep the camera's dtype (saturation is judged on it); noise averages down over the region.
         ramp[int(lv)] = {n: np.round(np.mean(v, axis=0)).astype(dtypes[n]) for n, v in acc.items()}
     projector.white()

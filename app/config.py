@@ -118,7 +118,7 @@ class SimConfig:
     drop_rate: float = 0.0
     stall_after_images: int = 0  # > 0: the right camera stops answering after that many images
     scene_rate_hz: float = 20.0  # scene frames (mesh_at t) per simulated second
-    realtime: bool = False       # False: a virtual clock, so capture runs at the renderer's pace
+    realtime: bool = False       # True: paced to the host clock (drop-oldest queue, as a real rig)
     render: dict = field(default_factory=dict)  # [sim.render]: fringescan.sim.render.RenderOptions fields
 
     def __post_init__(self) -> None:

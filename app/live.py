@@ -421,14 +421,20 @@ class SessionRecorder:
         return (f"recording to {self.path} failed after {self.written} complete frame(s): {self.error}; "
                 f"the {self.written} frame(s) written are intact")
 
-    def close(self, *, deadline: float) -> bool:
-        """Write what is queued (until ``deadline``), then stop; True if every frame was written."""
-        try:
-            self._queue.put(None, timeout=max(deadline - time.monotonic(), 0.01))
-        except queue.Full:
-            pass
+    def close(self, *, deadline: float, grace_s: float = 30.0) -> bool:
+        """Write what is queued, then stop; True if every frame was written.
+
+        A recorded frame is never dropped to meet the shutdown deadline: past ``deadline`` the
+        recorder gets ``grace_s`` more (and says so) before giving up.
+        """
+        self._queue.put(None)  # unbounded wait is fine: the thread drains the queue
         self._thread.join(timeout=max(deadline - time.monotonic(), 0.01))
+        if self._thread.is_alive():
+            log.warning("shutdown: still writing %d recorded frame(s) to %s", self._queue.qsize(), self.path)
+            self._thread.join(timeout=grace_s)
         self.writer.close()
+        if self._thread.is_alive():
+            self.error = self.error or OSError(f"recorder still busy after {grace_s} s more")
         return not self._thread.is_alive() and self.error is None
 
 
@@ -491,7 +497,6 @@ class Scanner:
     devices : projector, cameras ("left", "right"), rig, clock.
     capture : `fringescan.config.CaptureConfig`.
     on_result : viewer callback ``(item, result, fused, timings_ms)`` (worker thread).
-    on_counters : optional callback ``(index, counters_dict)`` after every triplet (capture thread).
     reconstruct : ``(rig, StereoFrame) -> FrameResult``; default the real reconstruction.
     record : a SessionRecorder, or None.
     drop_oldest : queue policy; default: drop-oldest unless the devices run on simulated time.
@@ -547,7 +552,7 @@ class Scanner:
 
     def _grab(self, cam, ev, settle_ns: int) -> CapturedImage:
         timeout_s = self.cfg.grab_timeout_s
-        if not getattr(cam, "free_running", False):
+        if cam.trigger_mode != "free":
             return cam.grab(timeout_s=timeout_s)
         # A free-running camera: skip images that may have been exposed before the pattern settled.
         # Without device timestamps the host arrival time bounds the exposure from above.
@@ -578,7 +583,7 @@ class Scanner:
                 clock.sleep_until(ev.timestamp_ns + settle_ns)
                 cams = [d.cameras[name] for name in CAMERAS]
                 for cam in cams:
-                    if not getattr(cam, "free_running", False):
+                    if cam.trigger_mode == "software":
                         cam.trigger()
                 for cam in cams:
                     try:

@@ -128,6 +128,15 @@ def _empty(index: int, rect, clock: _Clock, warnings: list[str], shape=None) -> 
                        warnings, rect)
 
 
+def _crop(mask: np.ndarray, pad: int) -> tuple[int, int, int, int]:
+    """(y0, y1, x0, x1) bounding box of a mask grown by ``pad`` pixels (whole image if empty)."""
+    h, w = mask.shape
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    if rows.size == 0:
+        return 0, h, 0, w
+    return (max(0, rows[0] - pad), min(h, rows[-1] + 1 + pad), max(0, cols[0] - pad), min(w, cols[-1] + 1 + pad))
+
+
 def _restrict(c: Crossings, keep: np.ndarray) -> tuple[Crossings, np.ndarray]:
     idx = np.flatnonzero(keep)
     rows = c.rows[idx]
@@ -176,10 +185,13 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
         fm = fringe_maps(r["pos"], r["neg"], r["white"], sine_lut)
         fms[cam] = fm
     clock.lap("phase")
-    for cam in ("left", "right"):
-        r, inside = views[cam]
-        regions[cam] = region_of_interest(fms[cam].white, np.where(inside, fms[cam].modulation, 0),
-                                          use_face=o.use_face, min_modulation=o.min_modulation)
+    # the face is looked for in the left view; the right view keeps its lit region on the same rows
+    regions["left"] = region_of_interest(fms["left"].white, np.where(views["left"][1], fms["left"].modulation, 0),
+                                         use_face=o.use_face, min_modulation=o.min_modulation)
+    lb = regions["left"].box
+    regions["right"] = region_of_interest(fms["right"].white, np.where(views["right"][1], fms["right"].modulation, 0),
+                                          use_face=False, min_modulation=o.min_modulation,
+                                          rows=(lb[1], lb[3]) if regions["left"].method == "face" else None)
     clock.lap("localize")
     h, w = rect.size[1], rect.size[0]
     if any(regions[c].method == "empty" for c in regions):
@@ -232,27 +244,36 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     xr_of_l, w_l = match_dense(ph["left"], cross["right"], ph["right"], match)
     xl_of_r, w_r = match_dense(ph["right"], cross["left"], ph["left"], inv)
     clock.lap("dense_match")
-    xs = np.arange(w, dtype=np.float64)[None, :]
-    ys = np.arange(h, dtype=np.float64)[:, None]
-    disp_l = remove_outliers(xs - xr_of_l)
-    disp_r = remove_outliers(xl_of_r - xs)
-    disp_l = smooth_disparity(disp_l, w_l, do.smooth_radius_px, do.edge_px, do.smooth_order)
-    disp_r = smooth_disparity(disp_r, w_r, do.smooth_radius_px, do.edge_px, do.smooth_order)
+    # the dense maps only live inside the matched rows and columns: work on that crop
+    y0, y1, x0, x1 = _crop(np.isfinite(xr_of_l) | np.isfinite(xl_of_r), pad=2)
+    xs = np.arange(x0, x1, dtype=np.float64)[None, :]
+    sl = (slice(y0, y1), slice(x0, x1))
+    disp_l = remove_outliers(xs - xr_of_l[sl])
+    disp_r = remove_outliers(xl_of_r[sl] - xs)
+    disp_l = smooth_disparity(disp_l, w_l[sl], do.smooth_radius_px, do.edge_px, do.smooth_order)
+    disp_r = smooth_disparity(disp_r, w_r[sl], do.smooth_radius_px, do.edge_px, do.smooth_order)
     clock.lap("dense_smooth")
-    maps = {}
+    maps, disparity = {}, {}
     for cam, disp in (("left", disp_l), ("right", disp_r)):
-        if cam == "left":
-            xyz = rect.triangulate(xs, xs - disp, ys)
-        else:
-            xyz = rect.triangulate(xs + disp, xs, ys)
-        z = xyz[..., 2]
-        with np.errstate(invalid="ignore"):
-            valid = np.isfinite(z) & (rect.to_rect(np.nan_to_num(xyz))[..., 2] > near)
-        xyz = xyz.astype(np.float32)
-        xyz[~valid] = np.nan
-        tex = _texture_rgb(views[cam][0]["white"])
-        maps[cam] = DenseMaps(xyz, tex, valid)
+        full = np.full((h, w), np.nan)
+        full[sl] = disp
+        disparity[cam] = full
+        yy, xx = np.nonzero(np.isfinite(disp))
+        dv = disp[yy, xx]
+        xx = xx + x0
+        pts = (rect.triangulate(xx, xx - dv, yy + y0) if cam == "left" else rect.triangulate(xx + dv, xx, yy + y0))
+        # rectified depth f B / d beyond the near limit (no matrix product needed)
+        good = np.all(np.isfinite(pts), axis=1) & (dv - off < f * B / near)
+        xyz = np.full((h, w, 3), np.nan, np.float32)
+        xyz[yy[good] + y0, xx[good]] = pts[good]
+        valid = np.zeros((h, w), bool)
+        valid[yy[good] + y0, xx[good]] = True
+        disparity[cam][~valid] = np.nan
+        maps[cam] = DenseMaps(xyz, _texture_rgb(views[cam][0]["white"]), valid)
     clock.lap("dense_triangulate")
+    xs = np.arange(w, dtype=np.float64)[None, :]
+    disp_r = disparity["right"]
+    disp_l = disparity["left"]
     cloud = fuse_maps(maps, xs + disp_r)
     clock.lap("fusion")
     clock.ms["total"] = sum(clock.ms.values())

@@ -14,16 +14,22 @@ Each frame sets its timelines first: ``frame`` (sequence = frame index) and ``ca
 (duration since the scan started).
 
 Where to send the data follows ``rr.script_add_args``: ``--save FILE.rrd`` writes a file,
-``--connect`` / ``--url URL`` stream to a running viewer, ``--serve`` serves gRPC, ``--stdout``
-pipes, ``--headless`` spawns no viewer. With no flag: spawn a native viewer where there is a
-display (``DISPLAY`` or ``WAYLAND_DISPLAY`` set); else serve gRPC on this machine (the URL is
-printed) so a viewer elsewhere can connect (``rerun URL``).
+``--connect`` / ``--url URL`` stream to a running viewer, ``--stdout`` pipes, ``--serve`` starts
+a gRPC server bound to 127.0.0.1 (the ``rerun`` CLI as a child process: the SDK's in-process server
+listens on every interface) and keeps it serving after the scan until Ctrl-C. With no flag: spawn a
+native viewer where there is a display (``DISPLAY`` or ``WAYLAND_DISPLAY`` set); else (no display,
+or ``--headless``) save to ``fringescan-YYYYmmdd-HHMMSS.rrd`` in the working folder and print its
+path: a headless machine has no viewer to show it, and a file loses nothing.
 """
 from __future__ import annotations
 
 import argparse
 import os
+import shutil
+import socket
+import subprocess
 import sys
+import time
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -85,8 +91,9 @@ def open_recording(args: argparse.Namespace, *, application_id: str = APPLICATIO
     if getattr(args, "stdout", False):
         rec.stdout(default_blueprint=bp)
     elif getattr(args, "serve", False):
-        url = rec.serve_grpc(default_blueprint=bp)
-        print(f"rerun: serving gRPC at {url} (open it with `rerun {url}`)", file=sys.stderr)
+        url = _start_server(rec)
+        rec.connect_grpc(url, default_blueprint=bp)
+        print(f"rerun: serving gRPC on 127.0.0.1: open it with `rerun {url}`", file=sys.stderr)
     elif getattr(args, "connect", False) or getattr(args, "url", None):
         rec.connect_grpc(getattr(args, "url", None), default_blueprint=bp)
     elif save is not None:
@@ -97,18 +104,74 @@ def open_recording(args: argparse.Namespace, *, application_id: str = APPLICATIO
     elif not getattr(args, "headless", False) and has_display():
         rec.spawn(default_blueprint=bp)
     else:
-        url = rec.serve_grpc(default_blueprint=bp)
-        print(f"rerun: no display; serving gRPC at {url} (open it with `rerun {url}`)",
-              file=sys.stderr)
+        path = os.path.abspath(time.strftime("fringescan-%Y%m%d-%H%M%S.rrd"))
+        rec.save(path, default_blueprint=bp)
+        print(f"rerun: no display: saving to {path} (view it with `rerun {path}`)", file=sys.stderr)
     return rec
 
 
+_SERVERS: dict[int, subprocess.Popen] = {}
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _start_server(rec, *, timeout_s: float = 10.0) -> str:
+    """A ``rerun --serve-grpc`` child bound to 127.0.0.1; returns its proxy URL."""
+    exe = shutil.which("rerun") or os.path.join(os.path.dirname(sys.executable), "rerun")
+    if not os.path.exists(exe):
+        raise OSError("--serve: the rerun command (rerun-sdk) is not installed")
+    port = int(os.environ.get("FRINGESCAN_RERUN_PORT", 0)) or _free_port()
+    proc = subprocess.Popen([exe, "--serve-grpc", "--bind", "127.0.0.1", "--port", str(port)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + timeout_s
+    while True:  # wait for it to listen
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
+            break
+        except OSError:
+            if proc.poll() is not None or time.monotonic() > deadline:
+                proc.kill()
+                raise OSError(f"--serve: the rerun gRPC server did not start on 127.0.0.1:{port}") from None
+            time.sleep(0.05)
+    _SERVERS[id(rec)] = proc
+    return f"rerun+http://127.0.0.1:{port}/proxy"
+
+
+def serve_until_interrupted(rec: "rr.RecordingStream") -> None:
+    """With ``--serve``: keep the server up for viewers until Ctrl-C (``rr.script_teardown``)."""
+    proc = _SERVERS.get(id(rec))
+    if proc is None:
+        return
+    print("rerun: still serving; Ctrl-C to stop", file=sys.stderr)
+    try:
+        while proc.poll() is None:
+            time.sleep(0.5)
+    except KeyboardInterrupt:
+        pass
+
+
+def flush_recording(rec: "rr.RecordingStream", *, timeout_s: float = 1.0) -> None:
+    """Send what is buffered, waiting at most ``timeout_s``."""
+    rec.flush(timeout_sec=timeout_s)
+
+
 def close_recording(rec: "rr.RecordingStream", *, timeout_s: float = 1.0) -> None:
-    """Flush what is buffered (bounded by ``timeout_s``) and close the sink."""
+    """Flush what is buffered (bounded by ``timeout_s``) and close the sink (and its server)."""
     try:
         rec.flush(timeout_sec=timeout_s)
     finally:
         rec.disconnect()
+        proc = _SERVERS.pop(id(rec), None)
+        if proc is not None:
+            proc.terminate()
+            try:
+                proc.wait(timeout=2.0)
+            except subprocess.TimeoutExpired:
+                proc.kill()
 
 
 def log_rig(rec: "rr.RecordingStream", rig: "Rig") -> None:

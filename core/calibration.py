@@ -225,8 +225,18 @@ def detect_board(image: np.ndarray, board: Board) -> Detection | None:
             return None
         ids = ids.reshape(-1).astype(np.int32)
         order = np.argsort(ids)
-        obj = board.object_points()[ids[order]]
-        return Detection(corners.reshape(-1, 2)[order].astype(np.float32), ids[order], obj, size)
+        ids, corners = ids[order], corners.reshape(-1, 2)[order].astype(np.float32)
+        # Refine with a window matched to the square size (the detector's default is 3 px).
+        row, col = np.divmod(ids, board.squares_x - 1)
+        nxt = np.nonzero((np.diff(row) == 0) & (np.diff(col) == 1))[0]
+        if nxt.size:
+            spacing = float(np.min(np.linalg.norm(corners[nxt + 1] - corners[nxt], axis=1)))
+            # stay inside the white gap between a corner and the nearest marker's black border
+            gap_px = 0.5 * (board.square_mm - board.marker_mm) * spacing / board.square_mm
+            half = int(np.clip(round(min(0.35 * spacing, 0.8 * gap_px)), 2, 12))
+            corners = cv2.cornerSubPix(gray, corners.reshape(-1, 1, 2), (half, half), (-1, -1),
+                                       (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-5)).reshape(-1, 2)
+        return Detection(corners, ids, board.object_points()[ids], size)
     raise ValueError(f"board must be a Checkerboard or CharucoSpec, got {type(board).__name__}")
 
 

@@ -36,6 +36,8 @@ class CPDOptions:
     landmarks : rank of the displacement field (number of kernel centres).
     max_motion_mm : cap on the initial sigma (the largest motion the registration is expected to absorb).
     min_sigma_mm : floor on sigma, so identical sets do not collapse the mixture.
+    tangential_weight : with target normals, weight of the in-plane part of a residual relative to the
+        part along the normal (point-to-plane M-step; 1 = CPD's isotropic M-step).
     workers : threads for k-d tree queries (-1: all cores).
     """
 
@@ -49,6 +51,7 @@ class CPDOptions:
     landmarks: int = 150
     max_motion_mm: float = 15.0
     min_sigma_mm: float = 0.05
+    tangential_weight: float = 0.05
     workers: int = -1
 
     def __post_init__(self) -> None:
@@ -62,6 +65,8 @@ class CPDOptions:
         for name in ("neighbours", "landmarks"):
             if getattr(self, name) < 1:
                 raise ValueError(f"CPDOptions.{name} must be >= 1, got {getattr(self, name)}")
+        if not 0 < self.tangential_weight <= 1:
+            raise ValueError(f"CPDOptions.tangential_weight must be in (0, 1], got {self.tangential_weight}")
         if self.rigid_iterations < 0 or self.nonrigid_iterations < 0:
             raise ValueError("CPDOptions iteration counts must be >= 0")
 
@@ -152,9 +157,13 @@ def farthest_point_sample(points: np.ndarray, count: int, seed: int = 0) -> np.n
 
 
 class _EStep:
-    """Truncated E-step: posterior of each data point over its k nearest moved centroids."""
+    """Truncated E-step: posterior of each data point over its k nearest moved centroids.
 
-    def __init__(self, X: np.ndarray, M: int, options: CPDOptions):
+    With target normals it also gathers, per centroid, the point-to-plane moments
+    ``A_m = sum_n P_mn Q_n`` and ``b_m = sum_n P_mn Q_n x_n`` with ``Q_n = n n^T + mu I``.
+    """
+
+    def __init__(self, X: np.ndarray, M: int, options: CPDOptions, normals: np.ndarray | None):
         self.X = X
         self.N = len(X)
         self.M = M
@@ -162,6 +171,12 @@ class _EStep:
         self.w = options.outlier_weight
         self.workers = options.workers
         self.x2 = np.einsum("ij,ij->i", X, X)
+        self.Q = None
+        if normals is not None:
+            mu = options.tangential_weight
+            Q = normals[:, :, None] * normals[:, None, :] + mu * np.eye(3)[None]
+            self.Q = Q.reshape(self.N, 9)
+            self.Qx = np.einsum("nij,nj->ni", Q, X)
 
     def __call__(self, T: np.ndarray, sigma2: float):
         d, idx = cKDTree(T).query(self.X, k=self.k, workers=self.workers)
@@ -171,11 +186,21 @@ class _EStep:
         c = (2.0 * np.pi * sigma2) ** 1.5 * self.w / (1.0 - self.w) * self.M / self.N
         P = g / (g.sum(axis=1, keepdims=True) + c)                 # (N, k)
         flat = idx.ravel()
-        P1 = np.bincount(flat, P.ravel(), minlength=self.M)         # (M,) sum over data
-        Pt1 = P.sum(axis=1)                                        # (N,) sum over centroids
-        PX = np.stack([np.bincount(flat, (P * self.X[:, j:j + 1]).ravel(), minlength=self.M)
-                       for j in range(3)], axis=1)                  # (M, 3)
-        return P1, Pt1, PX
+        Pf = P.ravel()
+        M = self.M
+
+        def gather(values):                                         # (N, C) -> (M, C): sum_n P_mn v_n
+            return np.stack([np.bincount(flat, (P * values[:, j:j + 1]).ravel(), minlength=M)
+                             for j in range(values.shape[1])], axis=1)
+
+        P1 = np.bincount(flat, Pf, minlength=M)                     # (M,) sum over data
+        Pt1 = P.sum(axis=1)                                         # (N,) sum over centroids
+        PX = gather(self.X)                                         # (M, 3)
+        if self.Q is None:
+            return P1, Pt1, PX, None, None
+        A = gather(self.Q).reshape(M, 3, 3)
+        b = gather(self.Qx)
+        return P1, Pt1, PX, A, b
 
 
 def _initial_sigma2(X: np.ndarray, Y: np.ndarray, options: CPDOptions) -> float:
@@ -191,8 +216,24 @@ def _sigma2(estep: _EStep, Pt1, P1, PX, T) -> float:
     return val / (3.0 * Np)
 
 
+def _skew(v: np.ndarray) -> np.ndarray:
+    """(M, 3) -> (M, 3, 3) cross-product matrices."""
+    S = np.zeros(v.shape[:-1] + (3, 3))
+    S[..., 0, 1], S[..., 0, 2], S[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    S[..., 1, 0], S[..., 2, 0], S[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
+    return S
+
+
+def _rotation(w: np.ndarray) -> np.ndarray:
+    theta = float(np.linalg.norm(w))
+    if theta < 1e-15:
+        return np.eye(3)
+    K = _skew(w / theta)
+    return np.eye(3) + np.sin(theta) * K + (1 - np.cos(theta)) * (K @ K)
+
+
 def register(source: np.ndarray, target: np.ndarray, options: CPDOptions | None = None,
-             gate_mm: float = 1.0) -> CPDResult:
+             gate_mm: float = 1.0, target_normals: np.ndarray | None = None) -> CPDResult:
     """Register ``source`` onto ``target``: rigid CPD, then non-rigid CPD with a low-rank kernel.
 
     Parameters
@@ -201,6 +242,10 @@ def register(source: np.ndarray, target: np.ndarray, options: CPDOptions | None 
     target : (N, 3) float ndarray, mm — the data.
     options : CPDOptions, optional.
     gate_mm : distance under which a moved source point counts as an inlier in the returned statistics.
+    target_normals : optional (N, 3) unit normals of the target surface.  With them the M-steps weigh the
+        in-plane part of each residual by ``options.tangential_weight`` (point-to-plane), which removes
+        the pull of the camera-fixed sampling density (two frames sampled by the same cameras otherwise
+        register with a motion biased towards zero).  The E-step is CPD's.
 
     Returns
     -------
@@ -211,8 +256,17 @@ def register(source: np.ndarray, target: np.ndarray, options: CPDOptions | None 
     X = _check_points("target", target)
     if not gate_mm > 0:
         raise ValueError(f"gate_mm must be > 0, got {gate_mm}")
+    normals = None
+    if target_normals is not None:
+        normals = np.asarray(target_normals, np.float64)
+        if normals.shape != X.shape:
+            raise ValueError(f"target_normals must be (N, 3) like target, got {normals.shape}")
+        norm = np.linalg.norm(normals, axis=1, keepdims=True)
+        if not np.all(np.isfinite(normals)) or np.any(norm < 1e-6):
+            raise ValueError("target_normals holds NaN, infinite or zero vectors")
+        normals = normals / norm
     M = len(Y)
-    estep = _EStep(X, M, options)
+    estep = _EStep(X, M, options, normals)
     floor2 = options.min_sigma_mm**2
     sigma2 = _initial_sigma2(X, Y, options)
     iterations = 0
@@ -222,17 +276,28 @@ def register(source: np.ndarray, target: np.ndarray, options: CPDOptions | None 
     t = np.zeros(3)
     T = Y.copy()
     for _ in range(options.rigid_iterations):
-        P1, Pt1, PX = estep(T, sigma2)
+        P1, Pt1, PX, A, b = estep(T, sigma2)
         Np = float(P1.sum())
         if Np < 1e-9:
             break
-        mu_x = (Pt1 @ X) / Np
-        mu_y = (P1 @ Y) / Np
-        A = (PX - np.outer(P1, mu_x)).T @ (Y - mu_y)                # X^ T P^T Y^
-        U, _, Vt = np.linalg.svd(A)
-        C = np.diag([1.0, 1.0, np.linalg.det(U @ Vt)])
-        R = U @ C @ Vt
-        t = mu_x - R @ mu_y
+        if A is None:
+            mu_x = (Pt1 @ X) / Np
+            mu_y = (P1 @ Y) / Np
+            Am = (PX - np.outer(P1, mu_x)).T @ (Y - mu_y)           # X^ T P^T Y^
+            U, _, Vt = np.linalg.svd(Am)
+            R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+            t = mu_x - R @ mu_y
+        else:
+            # one Gauss-Newton step of sum_m T_m^T A_m T_m - 2 T_m^T b_m in (rotation w, translation)
+            J = np.concatenate([-_skew(T), np.broadcast_to(np.eye(3), (M, 3, 3))], axis=2)   # (M, 3, 6)
+            r = b - np.einsum("mij,mj->mi", A, T)
+            JtA = np.einsum("mki,mkj->mij", J, A)                                              # (M, 6, 3)
+            H = np.einsum("mij,mjk->ik", JtA, J) + 1e-9 * np.eye(6)
+            g = np.einsum("mij,mj->i", JtA, r)
+            delta = np.linalg.solve(H, g)
+            dR = _rotation(delta[:3])
+            R = dR @ R
+            t = dR @ t + delta[3:]
         T_new = Y @ R.T + t
         step = float(np.max(np.abs(T_new - T)))
         T = T_new
@@ -251,13 +316,25 @@ def register(source: np.ndarray, target: np.ndarray, options: CPDOptions | None 
         return np.exp(np.maximum(d2, 0.0) * inv2b)
 
     Cm = kernel(Y0, centres)                                        # (M, L)
-    Gll = kernel(centres, centres) + 1e-8 * np.eye(len(centres))
-    coeffs = np.zeros((len(centres), 3))
-    # the rigid stage's sigma is dominated by the unmodelled non-rigid motion: restart from it
+    L = len(centres)
+    Gll = kernel(centres, centres) + 1e-8 * np.eye(L)
+    coeffs = np.zeros((L, 3))
     for _ in range(options.nonrigid_iterations):
-        P1, Pt1, PX = estep(T, sigma2)
+        P1, Pt1, PX, A, b = estep(T, sigma2)
+        if A is None:
+            target_m = PX
+        else:
+            # point-to-plane target of each centroid: minimiser of (T - xbar)^T A_m (T - xbar) reached
+            # through the isotropic system below (one L x L solve instead of a 3L x 3L one); at the fixed
+            # point T_m only moves along A_m's strong (normal) direction unless the prior pulls it.
+            Ainv_b = np.linalg.solve(A + 1e-9 * np.eye(3)[None], b[..., None])[..., 0]
+            Pm = np.maximum(P1, 1e-12)[:, None]
+            d = Ainv_b - T
+            # A_m / P1_m ~ n n^T + mu I: the step the plane asks for, applied to the current T
+            target_m = P1[:, None] * T + np.einsum("mij,mj->mi", A, d) / (1.0 + options.tangential_weight) \
+                * (P1[:, None] / Pm)
         lhs = (Cm * P1[:, None]).T @ Cm + options.lam * sigma2 * Gll
-        rhs = Cm.T @ (PX - P1[:, None] * Y0)
+        rhs = Cm.T @ (target_m - P1[:, None] * Y0)
         try:
             coeffs = np.linalg.solve(lhs, rhs)
         except np.linalg.LinAlgError:

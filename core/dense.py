@@ -381,25 +381,94 @@ def smooth_disparity(disparity: np.ndarray, weight: np.ndarray, radius_px: tuple
     d = np.asarray(disparity, np.float64)
     valid = np.isfinite(d)
     out = np.full(d.shape, np.nan)
-    # interior pixels (whole window valid and free of jumps): the unweighted fit is a fixed linear
-    # filter (Savitzky-Golay), applied as three separable passes
-    win = (2 * rx + 1, 2 * ry + 1)
+    if not valid.any():
+        return out
     jump = np.zeros_like(valid)
     with np.errstate(invalid="ignore"):
-        jump[:, 1:] |= np.abs(np.diff(d, axis=1)) > edge_px
-        jump[:, :-1] |= np.abs(np.diff(d, axis=1)) > edge_px
-        jump[1:, :] |= np.abs(np.diff(d, axis=0)) > edge_px
-        jump[:-1, :] |= np.abs(np.diff(d, axis=0)) > edge_px
-    good = (valid & ~jump).astype(np.uint8)
-    full = cv2.erode(good, np.ones((win[1], win[0]), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
-    if full.any():
-        fill = np.where(valid, d, 0.0)
-        total = np.zeros(d.shape)
-        for (kx, ky) in _sg_terms(ry, rx, order):
-            total += cv2.sepFilter2D(fill, cv2.CV_64F, kx, ky, borderType=cv2.BORDER_CONSTANT)
-        out[full] = total[full]
-    todo = valid & ~full
-    _smooth_kernel(d, np.asarray(weight, np.float64), todo, ry, rx, float(edge_px), int(order), out)
+        dx = np.abs(np.diff(d, axis=1)) > edge_px
+        dy = np.abs(np.diff(d, axis=0)) > edge_px
+    jump[:, 1:] |= dx
+    jump[:, :-1] |= dx
+    jump[1:, :] |= dy
+    jump[:-1, :] |= dy
+    q = np.where(valid & ~jump, np.asarray(weight, np.float64), 0.0)
+    v = np.where(valid, d, 0.0)
+    # normal equations of the weighted fit at every pixel at once: each entry is a correlation of
+    # the weights (or weighted values) with a separable kernel u_x^a u_y^b
+    ux = np.arange(-rx, rx + 1, dtype=np.float64)
+    uy = np.arange(-ry, ry + 1, dtype=np.float64)
+    exps = _EXPS[:3] if order == 1 else _EXPS
+    need = sorted({(ea[0] + eb[0], ea[1] + eb[1]) for ea in exps for eb in exps})
+    M = {ab: cv2.sepFilter2D(q, cv2.CV_64F, ux ** ab[0], uy ** ab[1], borderType=cv2.BORDER_CONSTANT)
+         for ab in need}
+    qv = q * v
+    Rv = [cv2.sepFilter2D(qv, cv2.CV_64F, ux ** e[0], uy ** e[1], borderType=cv2.BORDER_CONSTANT) for e in exps]
+    nb = len(exps)
+    idx = np.array([[need.index((ea[0] + eb[0], ea[1] + eb[1])) for eb in exps] for ea in exps], np.int64)
+    _solve_kernel(np.stack([M[ab] for ab in need]), idx, np.stack(Rv), valid, d, out)
+    # where the window straddles a depth edge the fit drifts from the data: refit those pixels with
+    # the edge-aware kernel, which drops neighbours of another surface
+    with np.errstate(invalid="ignore"):
+        todo = valid & ((np.abs(out - d) > 0.5 * edge_px) | ~np.isfinite(out))
+    if todo.any():
+        _smooth_kernel(d, np.asarray(weight, np.float64), todo, ry, rx, float(edge_px), int(order), out)
+    return out
+
+
+_EXPS = ((0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2))
+
+
+@numba.njit(cache=True)
+def _solve_kernel(Mom, idx, R, valid, d, out):
+    nb = idx.shape[0]
+    h, w = valid.shape
+    L = np.zeros((nb, nb))
+    z = np.zeros(nb)
+    bsol = np.zeros(nb)
+    for y in range(h):
+        for x in range(w):
+            if not valid[y, x]:
+                continue
+            a00 = Mom[idx[0, 0], y, x]
+            if a00 <= 0:
+                continue
+            # fewer parameters where the window holds too little data for a quadric
+            m = nb
+            ok = False
+            while not ok:
+                ok = True
+                for i in range(m):
+                    for j in range(i + 1):
+                        sacc = Mom[idx[j, i], y, x]
+                        for k in range(j):
+                            sacc -= L[i, k] * L[j, k]
+                        if i == j:
+                            if sacc <= 1e-6 * a00:
+                                ok = False
+                                break
+                            L[i, i] = np.sqrt(sacc)
+                        else:
+                            L[i, j] = sacc / L[j, j]
+                    if not ok:
+                        break
+                if not ok:
+                    m = 3 if m > 3 else 1
+                    if m == 1:
+                        break
+            if not ok:
+                out[y, x] = R[0, y, x] / a00
+                continue
+            for i in range(m):
+                sacc = R[i, y, x]
+                for k in range(i):
+                    sacc -= L[i, k] * z[k]
+                z[i] = sacc / L[i, i]
+            for i in range(m - 1, -1, -1):
+                sacc = z[i]
+                for k in range(i + 1, m):
+                    sacc -= L[k, i] * bsol[k]
+                bsol[i] = sacc / L[i, i]
+            out[y, x] = bsol[0]
     return out
 
 

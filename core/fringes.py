@@ -64,6 +64,29 @@ class FringeMaps:
     white: np.ndarray
 
 
+@numba.njit(cache=True)
+def _maps_kernel(p, n, w, g_tab, s_tab, use_lut, diff, sine, mod):
+    h, wd = p.shape
+    for y in range(h):
+        for x in range(wd):
+            a = p[y, x]
+            b = n[y, x]
+            c = w[y, x]
+            d = a - b
+            two = 2.0 * c - a - b
+            diff[y, x] = d
+            mod[y, x] = 0.5 * two
+            if two <= 0:
+                sine[y, x] = 0.0
+                continue
+            if use_lut:
+                g = (c - a) / two
+                v = np.interp(g, g_tab, s_tab)
+            else:
+                v = d / two
+            sine[y, x] = min(max(v, -1.0), 1.0)
+
+
 def fringe_maps(pos: np.ndarray, neg: np.ndarray, white: np.ndarray,
                 sine_lut: tuple[np.ndarray, np.ndarray] | None = None) -> FringeMaps:
     """Compute the fringe signals of one view from its three (rectified) images.
@@ -74,16 +97,13 @@ def fringe_maps(pos: np.ndarray, neg: np.ndarray, white: np.ndarray,
     p, n, w = gray(pos), gray(neg), gray(white)
     if not (p.shape == n.shape == w.shape):
         raise ValueError(f"pos, neg and white differ in shape: {p.shape} {n.shape} {w.shape}")
-    diff = p - n
-    two_ia = 2.0 * w - p - n
-    with np.errstate(divide="ignore", invalid="ignore"):
-        if sine_lut is None:
-            s = diff / two_ia
-        else:
-            g = (w - p) / two_ia
-            s = np.interp(g.ravel(), sine_lut[0], sine_lut[1]).reshape(g.shape).astype(np.float32)
-    s = np.nan_to_num(np.clip(s, -1.0, 1.0), nan=0.0).astype(np.float32)
-    return FringeMaps(diff=diff, sine=s, modulation=(0.5 * two_ia).astype(np.float32), white=w)
+    diff = np.empty(p.shape, np.float32)
+    sine = np.empty(p.shape, np.float32)
+    mod = np.empty(p.shape, np.float32)
+    g_tab, s_tab = sine_lut if sine_lut is not None else (np.zeros(2), np.zeros(2))
+    _maps_kernel(p, n, w, np.asarray(g_tab, np.float64), np.asarray(s_tab, np.float64), sine_lut is not None,
+                 diff, sine, mod)
+    return FringeMaps(diff=diff, sine=sine, modulation=mod, white=w)
 
 
 @dataclass(frozen=True, eq=False)
@@ -110,7 +130,7 @@ class Crossings:
 
 
 @numba.njit(cache=True)
-def _crossings_kernel(diff, modulation, mask, min_mod, min_slope_frac):
+def _crossings_kernel(diff, sine, modulation, mask, min_mod, min_slope_frac):
     h, w = diff.shape
     cap = h * w // 2 + 1
     xs = np.empty(cap, np.float64)
@@ -135,16 +155,31 @@ def _crossings_kernel(diff, modulation, mask, min_mod, min_slope_frac):
             # so a line is unbiased there and four samples halve the noise of two
             d0 = diff[y, x - 1]
             d3 = diff[y, x + 2]
-            sl = (-3.0 * d0 - a + b + 3.0 * d3) / 10.0
-            mean = 0.25 * (d0 + a + b + d3)
-            xc = x + 0.5
-            if sl != 0.0:
-                xr = xc - mean / sl
-            else:
-                xr = xc
-            if not (x <= xr <= x + 1) or ((sl > 0) != (b > a)):
-                xr = x + a / (a - b)  # two-point fallback where the 4-sample fit is off the bracket
-                sl = b - a
+            # the phase, not the signal, is locally linear: fit a line to arcsin(sin phi) so a
+            # sinusoid's curvature does not bias the zero; four samples where they are monotone and
+            # off the peaks (a fringe wider than about 6 px), else the two around the change-over
+            s0 = sine[y, x - 1]
+            s1 = sine[y, x]
+            s2 = sine[y, x + 1]
+            s3 = sine[y, x + 2]
+            rising = b > a
+            mono = (d0 < a < b < d3) if rising else (d0 > a > b > d3)
+            xr = -1.0
+            if mono and max(abs(s0), abs(s3)) < 0.95:
+                t0 = np.arcsin(s0)
+                t1 = np.arcsin(s1)
+                t2 = np.arcsin(s2)
+                t3 = np.arcsin(s3)
+                slp = (-3.0 * t0 - t1 + t2 + 3.0 * t3) / 10.0
+                if slp != 0.0:
+                    xr = x + 0.5 - 0.25 * (t0 + t1 + t2 + t3) / slp
+            if not (x <= xr <= x + 1):
+                t1 = np.arcsin(s1)
+                t2 = np.arcsin(s2)
+                xr = x + t1 / (t1 - t2) if t1 != t2 else x + a / (a - b)
+                if not (x <= xr <= x + 1):
+                    xr = x + a / (a - b)
+            sl = (-3.0 * d0 - a + b + 3.0 * d3) / 10.0 if mono else b - a
             if abs(sl) < min_slope_frac * m:
                 continue
             if xr - last < 1.0:
@@ -178,6 +213,6 @@ def find_crossings(fm: FringeMaps, mask: np.ndarray | None = None, min_modulatio
         mask = np.ones((h, w), bool)
     if mask.shape != (h, w):
         raise ValueError(f"mask must have shape {(h, w)}, got {mask.shape}")
-    xs, pol, rs, sl = _crossings_kernel(fm.diff, fm.modulation, mask.astype(np.bool_),
+    xs, pol, rs, sl = _crossings_kernel(fm.diff, fm.sine, fm.modulation, mask.astype(np.bool_),
                                         float(min_modulation), float(min_slope_frac))
     return Crossings(x=xs, polarity=pol, row_start=rs, slope=sl)

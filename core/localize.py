@@ -22,7 +22,7 @@ class Region:
     method: str
 
 
-def modulation_mask(modulation: np.ndarray, min_modulation: float = 4.0, rel_threshold: float = 0.08,
+def modulation_mask(modulation: np.ndarray, min_modulation: float = 4.0, rel_threshold: float = 0.04,
                     min_area_frac: float = 0.002) -> np.ndarray:
     """(H, W) bool: pixels where the fringe modulation ``Ia`` is high enough to decode.
 
@@ -30,18 +30,24 @@ def modulation_mask(modulation: np.ndarray, min_modulation: float = 4.0, rel_thr
     98th percentile of the lit pixels, so it follows exposure.  Specks are removed and holes
     smaller than a fringe closed; connected parts under ``min_area_frac`` of the image are dropped.
     """
-    m = np.asarray(modulation, np.float32)
+    full = np.asarray(modulation, np.float32)
+    # the region is smooth at the scale of a fringe: find it at half resolution (4x less work)
+    m = cv2.resize(full, (full.shape[1] // 2, full.shape[0] // 2), interpolation=cv2.INTER_AREA) \
+        if min(full.shape) >= 64 else full
     lit = m > min_modulation
     if not lit.any():
-        return np.zeros(m.shape, bool)
-    thr = max(min_modulation, rel_threshold * float(np.percentile(m[lit], 98)))
+        return np.zeros(full.shape, bool)
+    thr = max(min_modulation, rel_threshold * float(np.percentile(m[lit][::7], 98)))
     mask = (m > thr).astype(np.uint8)
-    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
     mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, k)
     n, lab, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     keep = np.zeros(n, bool)
     keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= min_area_frac * m.size
-    return keep[lab]
+    mask = keep[lab].astype(np.uint8)
+    if mask.shape != full.shape:
+        mask = cv2.resize(mask, (full.shape[1], full.shape[0]), interpolation=cv2.INTER_NEAREST)
+    return mask.astype(bool) & (full > thr * 0.5)
 
 
 @lru_cache(maxsize=1)
@@ -53,7 +59,7 @@ def _face_cascade():
     return None if c.empty() else c
 
 
-def detect_face(white: np.ndarray, work_width_px: int = 320) -> tuple[int, int, int, int] | None:
+def detect_face(white: np.ndarray, work_width_px: int = 240) -> tuple[int, int, int, int] | None:
     """Largest frontal face on a white image, (x0, y0, x1, y1) pixels, or None.
 
     white : (H, W) grey image.  The detector runs on a copy scaled to ``work_width_px`` wide.
@@ -67,7 +73,8 @@ def detect_face(white: np.ndarray, work_width_px: int = 320) -> tuple[int, int, 
     s = min(1.0, work_width_px / img.shape[1])
     small = cv2.resize(img, None, fx=s, fy=s, interpolation=cv2.INTER_AREA) if s < 1 else img
     small = cv2.equalizeHist(small)
-    faces = cascade.detectMultiScale(small, scaleFactor=1.1, minNeighbors=5, minSize=(24, 24))
+    side = max(24, small.shape[1] // 8)  # a face nearer than 1/8 of the frame is not the subject
+    faces = cascade.detectMultiScale(small, scaleFactor=1.15, minNeighbors=4, minSize=(side, side))
     if len(faces) == 0:
         return None
     x, y, w, h = max(faces, key=lambda f: f[2] * f[3])
@@ -75,13 +82,18 @@ def detect_face(white: np.ndarray, work_width_px: int = 320) -> tuple[int, int, 
 
 
 def region_of_interest(white: np.ndarray, modulation: np.ndarray, use_face: bool = True,
-                       head_scale: tuple[float, float] = (1.9, 2.3), min_modulation: float = 4.0) -> Region:
+                       head_scale: tuple[float, float] = (2.2, 2.6), min_modulation: float = 4.0,
+                       rows: tuple[int, int] | None = None) -> Region:
     """Where to reconstruct: the lit region, cut to the head when a face is found.
 
     white, modulation : (H, W) rectified white image and fringe modulation, grey levels.
     head_scale : (width, height) factors growing the detector's face box to the whole head.
+    rows : optional (y0, y1): keep only these rows (the other view's head rows, on a rectified pair).
     """
     lit = modulation_mask(modulation, min_modulation=min_modulation)
+    if rows is not None:
+        lit[:max(0, rows[0])] = False
+        lit[max(0, rows[1]):] = False
     method = "modulation"
     if use_face and lit.any():
         face = detect_face(white)

@@ -45,34 +45,67 @@ class MatchOptions:
             raise ValueError(f"MatchOptions.disparity_range_px must be (min, max) with min < max, got {(lo, hi)}")
 
 
-def local_widths(c: Crossings) -> np.ndarray:
-    """(N,) float32: mean distance to the neighbouring crossings on the same row, pixels."""
+def side_gaps(c: Crossings) -> tuple[np.ndarray, np.ndarray]:
+    """(gap to the previous crossing, gap to the next) on the same row, (N,) float32 px; 0 where none."""
     x = c.x
     n = x.size
-    gl = np.full(n, np.nan)
-    gr = np.full(n, np.nan)
+    gl = np.zeros(n, np.float32)
+    gr = np.zeros(n, np.float32)
     if n > 1:
         same = np.diff(c.rows) == 0
-        d = np.diff(x)
-        gr[:-1] = np.where(same, d, np.nan)
-        gl[1:] = np.where(same, d, np.nan)
-    both = np.stack([gl, gr])
-    cnt = np.isfinite(both).sum(axis=0)
-    w = np.where(cnt > 0, np.nansum(both, axis=0) / np.maximum(cnt, 1), 0.0)
-    return w.astype(np.float32)
+        d = np.diff(x).astype(np.float32)
+        gr[:-1] = np.where(same, d, 0)
+        gl[1:] = np.where(same, d, 0)
+    return gl, gr
 
 
-def _bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+def local_widths(c: Crossings, radius: int = 3) -> np.ndarray:
+    """(N,) float32: local half-period, the median gap between crossings within ``radius`` places
+    on the row, px.  A median, because a missed, occluded or false crossing spoils one or two gaps."""
+    out = np.zeros(len(c), np.float32)
+    return _widths_kernel(c.x, c.row_start, radius, out)
+
+
+@numba.njit(cache=True)
+def _widths_kernel(x, rs, radius, out):
+    buf = np.empty(2 * radius + 2)
+    for y in range(rs.size - 1):
+        a0, a1 = rs[y], rs[y + 1]
+        for a in range(a0, a1):
+            lo = max(a0, a - radius)
+            hi = min(a1 - 1, a + radius)
+            k = 0
+            for b in range(lo, hi):
+                buf[k] = x[b + 1] - x[b]
+                k += 1
+            out[a] = np.median(buf[:k]) if k > 0 else 0.0
+    return out
+
+
+@numba.njit(cache=True)
+def _descriptor_kernel(img, x, rows, hw, ox, oy, out):
     h, w = img.shape
-    x = np.clip(x, 0, w - 1.001)
-    y = np.clip(y, 0, h - 1.001)
-    x0 = x.astype(np.int64)
-    y0 = y.astype(np.int64)
-    fx = x - x0
-    fy = y - y0
-    top = img[y0, x0] * (1 - fx) + img[y0, x0 + 1] * fx
-    bot = img[y0 + 1, x0] * (1 - fx) + img[y0 + 1, x0 + 1] * fx
-    return top * (1 - fy) + bot * fy
+    k = 0
+    for a in range(x.size):
+        tot = 0.0
+        k = 0
+        for yo in oy:
+            yy = min(max(rows[a] + yo, 0.0), h - 1.001)
+            y0 = int(yy)
+            fy = yy - y0
+            for xo in ox:
+                xx = min(max(x[a] + xo * hw[a], 0.0), w - 1.001)
+                x0 = int(xx)
+                fx = xx - x0
+                v = ((img[y0, x0] * (1 - fx) + img[y0, x0 + 1] * fx) * (1 - fy)
+                     + (img[y0 + 1, x0] * (1 - fx) + img[y0 + 1, x0 + 1] * fx) * fy)
+                out[a, k] = v
+                tot += v
+                k += 1
+        mean = max(tot / k, 1.0)  # grey levels: a black patch is not amplified into noise
+        for q in range(k):
+            out[a, q] /= mean
+    return out
 
 
 def texture_descriptors(white: np.ndarray, c: Crossings, widths: np.ndarray) -> np.ndarray:
@@ -81,20 +114,16 @@ def texture_descriptors(white: np.ndarray, c: Crossings, widths: np.ndarray) -> 
     Samples sit at fractions of the local half-period across the fringe and a few rows along it,
     so the descriptor is the same in both views whatever the fringe width and the camera gain.
     """
+    out = np.empty((len(c), _OFFSETS_X.size * _OFFSETS_Y.size), np.float32)
     if len(c) == 0:
-        return np.zeros((0, _OFFSETS_X.size * _OFFSETS_Y.size), np.float32)
-    y = c.rows.astype(np.float32)
-    hw = np.maximum(widths, 1.0)
-    sx = (c.x.astype(np.float32)[:, None, None] + _OFFSETS_X[None, None, :] * hw[:, None, None]
-          + 0.0 * _OFFSETS_Y[None, :, None])
-    sy = np.broadcast_to(y[:, None, None] + _OFFSETS_Y[None, :, None], sx.shape)
-    v = _bilinear(white.astype(np.float32, copy=False), sx.reshape(-1), sy.reshape(-1))
-    v = v.reshape(len(c), -1)
-    return (v / np.maximum(v.mean(axis=1, keepdims=True), 1e-3)).astype(np.float32)
+        return out
+    hw = np.maximum(np.asarray(widths, np.float64), 1.0)
+    return _descriptor_kernel(np.asarray(white, np.float32), c.x, c.rows.astype(np.float64), hw,
+                              _OFFSETS_X.astype(np.float64), _OFFSETS_Y.astype(np.float64), out)
 
 
 @numba.njit(cache=True)
-def _dp_rows(lx, lp, lrs, lw, lf, rx, rp, rrs, rw, rf, prior, occ, tex_s, wid_s, pri_s, dlo, dhi, rows, match):
+def _dp_rows(lx, lp, lrs, lw, lgl, lgr, lf, rx, rp, rrs, rw, rgl, rgr, rf, prior, occ, tex_s, wid_s, pri_s, dlo, dhi, rows, match):
     k = lf.shape[1]
     for y in rows:
         la, lb = lrs[y], lrs[y + 1]
@@ -128,8 +157,13 @@ def _dp_rows(lx, lp, lrs, lw, lf, rx, rp, rrs, rw, rf, prior, occ, tex_s, wid_s,
                     for q in range(k):
                         tc += abs(lf[a, q] - rf[b, q])
                     c = min(tc / k / tex_s, 3.0)
-                    if lw[a] > 0 and rw[b] > 0:
-                        c += min(abs(np.log(lw[a] / rw[b])) / wid_s, 3.0)
+                    # widths on each side; an occlusion next to one crossing spoils one side only
+                    wc = 3.0
+                    if lgl[a] > 0 and rgl[b] > 0:
+                        wc = min(wc, abs(np.log(lgl[a] / rgl[b])) / wid_s)
+                    if lgr[a] > 0 and rgr[b] > 0:
+                        wc = min(wc, abs(np.log(lgr[a] / rgr[b])) / wid_s)
+                    c += wc
                     if prior[a] == prior[a]:  # not NaN
                         hw = max(lw[a], 1.0)
                         c += min(abs(rx[b] - prior[a]) / (hw * pri_s), 3.0)
@@ -153,10 +187,16 @@ def _dp_rows(lx, lp, lrs, lw, lf, rx, rp, rrs, rw, rf, prior, occ, tex_s, wid_s,
     return match
 
 
+def crossing_features(left: Crossings, right: Crossings, white_left: np.ndarray, white_right: np.ndarray):
+    """(left widths, left descriptors, right widths, right descriptors) for :func:`match_rows`."""
+    lw, rw = local_widths(left), local_widths(right)
+    return lw, texture_descriptors(white_left, left, lw), rw, texture_descriptors(white_right, right, rw)
+
+
 def match_rows(left: Crossings, right: Crossings, white_left: np.ndarray, white_right: np.ndarray,
                options: MatchOptions | None = None, prior_x_right: np.ndarray | None = None,
                disparity_window_px: tuple[np.ndarray, np.ndarray] | None = None,
-               rows: np.ndarray | None = None) -> np.ndarray:
+               rows: np.ndarray | None = None, features: tuple | None = None) -> np.ndarray:
     """Match left to right crossings, row by row.
 
     left, right : crossings of the two rectified views (same number of rows).
@@ -165,14 +205,14 @@ def match_rows(left: Crossings, right: Crossings, white_left: np.ndarray, white_
     disparity_window_px : optional per-left-crossing (lo, hi) arrays of allowed ``x_left - x_right``,
         intersected with ``options.disparity_range_px``.
     rows : optional rows to match (default all); crossings of other rows stay unmatched.
+    features : optional (left widths, left descriptors, right widths, right descriptors) computed
+        once by :func:`crossing_features` (reused across passes).
     Returns (N_left,) int64: index into ``right`` of each left crossing's match, -1 where unmatched.
     """
     o = options or MatchOptions()
     if left.row_start.size != right.row_start.size:
         raise ValueError("left and right crossings must come from images with the same number of rows")
-    lw, rw = local_widths(left), local_widths(right)
-    lf = texture_descriptors(white_left, left, lw)
-    rf = texture_descriptors(white_right, right, rw)
+    lw, lf, rw, rf = features if features is not None else crossing_features(left, right, white_left, white_right)
     prior = (np.full(len(left), np.nan) if prior_x_right is None
              else np.asarray(prior_x_right, np.float64).reshape(-1))
     if prior.size != len(left):
@@ -185,18 +225,23 @@ def match_rows(left: Crossings, right: Crossings, white_left: np.ndarray, white_
         dlo = np.maximum(dlo, np.nan_to_num(np.asarray(disparity_window_px[0], np.float64), nan=-np.inf))
         dhi = np.minimum(dhi, np.nan_to_num(np.asarray(disparity_window_px[1], np.float64), nan=np.inf))
     rows = (np.arange(left.row_start.size - 1) if rows is None else np.asarray(rows, np.int64))
-    return _dp_rows(left.x, left.polarity, left.row_start, lw, lf, right.x, right.polarity, right.row_start,
-                    rw, rf, prior, o.occlusion_cost, o.texture_scale, o.width_scale, o.prior_scale,
+    lgl, lgr = side_gaps(left)
+    rgl, rgr = side_gaps(right)
+    return _dp_rows(left.x, left.polarity, left.row_start, lw, lgl, lgr, lf, right.x, right.polarity,
+                    right.row_start, rw, rgl, rgr, rf, prior, o.occlusion_cost, o.texture_scale, o.width_scale, o.prior_scale,
                     dlo, dhi, rows, match)
 
 
-def disparity_prior(left: Crossings, right: Crossings, match: np.ndarray, rows_radius: int = 12,
-                    cols_radius_widths: float = 4.0) -> np.ndarray:
+def disparity_prior(left: Crossings, right: Crossings, match: np.ndarray, labels: np.ndarray | None = None,
+                    rows_radius: int = 12, cols_radius_widths: float = 4.0, min_votes: int = 3) -> np.ndarray:
     """Robust expected right column of every left crossing from its neighbours' matches.
 
-    For each left crossing, the median disparity of matched crossings within ``rows_radius`` rows
-    and ``cols_radius_widths`` local fringe widths; a row whose matcher slipped by a fringe is
-    outvoted by the rows around it.  Returns (N_left,) float64, NaN where no neighbour matched.
+    With ``labels`` (fringe curves, see :func:`fringescan.core.axis.link_fringe_curves`), the
+    neighbours are the matched crossings of the same curve within ``rows_radius`` rows: disparity
+    varies slowly along a fringe even on a steep nose side.  Without (or where the curve has fewer
+    than ``min_votes`` matches), those within ``rows_radius`` rows and ``cols_radius_widths`` local
+    fringe widths.  The median of their disparities outvotes a row whose matcher slipped by a fringe.
+    Returns (N_left,) float64, NaN where no neighbour matched.
     """
     out = np.full(len(left), np.nan)
     ok = match >= 0
@@ -204,24 +249,61 @@ def disparity_prior(left: Crossings, right: Crossings, match: np.ndarray, rows_r
         return out
     rows = left.rows
     disp = np.where(ok, left.x - right.x[np.maximum(match, 0)], np.nan)
+    if labels is not None:
+        order = np.lexsort((rows, labels))
+        _curve_prior_kernel(order, np.asarray(labels, np.int64), rows, disp, left.x, rows_radius, min_votes, out)
     widths = np.maximum(local_widths(left), 1.0)
-    return _prior_kernel(left.x, rows, left.row_start, disp, widths, rows_radius, cols_radius_widths, out)
+    return _prior_kernel(left.x, rows, left.row_start, disp, widths, rows_radius, cols_radius_widths, min_votes, out)
 
 
 @numba.njit(cache=True)
-def _prior_kernel(x, rows, rs, disp, widths, rr, cw, out):
+def _curve_prior_kernel(order, labels, rows, disp, x, rr, min_votes, out):
+    n = order.size
+    buf = np.empty(2 * rr + 2, np.float64)
+    s = 0
+    while s < n:
+        e = s
+        lab = labels[order[s]]
+        while e < n and labels[order[e]] == lab:
+            e += 1
+        lo = s
+        for k in range(s, e):
+            a = order[k]
+            y = rows[a]
+            while rows[order[lo]] < y - rr:
+                lo += 1
+            cnt = 0
+            q = lo
+            while q < e and rows[order[q]] <= y + rr:
+                v = disp[order[q]]
+                if v == v and cnt < buf.size:
+                    buf[cnt] = v
+                    cnt += 1
+                q += 1
+            if cnt >= min_votes:
+                out[a] = x[a] - np.median(buf[:cnt])
+        s = e
+    return out
+
+
+@numba.njit(cache=True)
+def _prior_kernel(x, rows, rs, disp, widths, rr, cw, min_votes, out):
     h = rs.size - 1
     buf = np.empty(4096, np.float64)
     for a in range(x.size):
+        if out[a] == out[a]:
+            continue  # already set from its fringe curve
         y = rows[a]
         rad = cw * widths[a]
         cnt = 0
         for yy in range(max(0, y - rr), min(h, y + rr + 1)):
-            for b in range(rs[yy], rs[yy + 1]):
-                if abs(x[b] - x[a]) <= rad and disp[b] == disp[b] and cnt < 4096:
+            b = rs[yy] + np.searchsorted(x[rs[yy]:rs[yy + 1]], x[a] - rad)
+            while b < rs[yy + 1] and x[b] <= x[a] + rad:
+                if disp[b] == disp[b] and cnt < 4096:
                     buf[cnt] = disp[b]
                     cnt += 1
-        if cnt >= 3:
+                b += 1
+        if cnt >= min_votes:
             out[a] = x[a] - np.median(buf[:cnt])
     return out
 
@@ -237,14 +319,18 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
     3. A match further than half a half-period from the median of its own neighbours is dropped.
     Returns (N_left,) int64 partner index in ``right`` or -1.
     """
+    from .axis import link_fringe_curves
+
     o = options or MatchOptions()
     h = left.row_start.size - 1
+    labels = link_fringe_curves(left.x, left.polarity, left.row_start)
     step = max(1, h // max(1, coarse_rows))
     coarse = np.arange(step // 2, h, step)
-    m1 = match_rows(left, right, white_left, white_right, o, rows=coarse)
+    feats = crossing_features(left, right, white_left, white_right)
+    m1 = match_rows(left, right, white_left, white_right, o, rows=coarse, features=feats)
     if (m1 >= 0).sum() < 20:
-        return match_rows(left, right, white_left, white_right, o)
-    prior = disparity_prior(left, right, m1, rows_radius=2 * step + 1)
+        return match_rows(left, right, white_left, white_right, o, features=feats)
+    prior = disparity_prior(left, right, m1, labels, rows_radius=3 * step + 1)
     hw = np.maximum(local_widths(left), 1.0)
     ok1 = m1 >= 0
     d1 = left.x[ok1] - right.x[m1[ok1]]
@@ -256,8 +342,9 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
     dp = left.x - prior
     lo[has] = dp[has] - window_widths * hw[has]
     hi[has] = dp[has] + window_widths * hw[has]
-    m2 = match_rows(left, right, white_left, white_right, o, prior_x_right=prior, disparity_window_px=(lo, hi))
-    prior2 = disparity_prior(left, right, m2)
+    m2 = match_rows(left, right, white_left, white_right, o, prior_x_right=prior, disparity_window_px=(lo, hi),
+                    features=feats)
+    prior2 = disparity_prior(left, right, m2, labels, cols_radius_widths=0.75)
     ok = m2 >= 0
     xr = right.x[np.maximum(m2, 0)]
     bad = ok & np.isfinite(prior2) & (np.abs(xr - prior2) > 0.5 * hw)

@@ -22,6 +22,8 @@ class Rectification:
     P1, P2 : (3, 4) float64, projection matrices of the rectified cameras, in the rectified left frame.
     size : (width, height) of both rectified images, pixels.
     map_left, map_right : pair of (H, W) float32 maps for ``cv2.remap`` (rectified pixel -> raw pixel).
+    fast_left, fast_right : the same maps in OpenCV's fixed-point form (twice as fast to remap).
+    valid_left, valid_right : (H, W) bool, rectified pixels whose source lies inside the raw image.
     focal_px, baseline_mm : rectified focal length and stereo baseline.
     cx_left, cx_right, cy : rectified principal points, pixels.
     """
@@ -33,6 +35,10 @@ class Rectification:
     size: tuple[int, int]
     map_left: tuple[np.ndarray, np.ndarray]
     map_right: tuple[np.ndarray, np.ndarray]
+    fast_left: tuple[np.ndarray, np.ndarray] | None = None
+    fast_right: tuple[np.ndarray, np.ndarray] | None = None
+    valid_left: np.ndarray | None = None
+    valid_right: np.ndarray | None = None
 
     @property
     def focal_px(self) -> float:
@@ -131,10 +137,15 @@ def compute_rectification(rig: Rig, size: tuple[int, int] | None = None) -> Rect
     cy = 0.5 * ((size[1] / 2.0 - 0.5) - P1[1, 1] * _centre_ny(rig.left, R1)
                 + (size[1] / 2.0 - 0.5) - P2[1, 1] * _centre_ny(rig.right, R2))
     P1[1, 2] = P2[1, 2] = cy
-    maps = []
+    maps, fast, valid = [], [], []
     for cam, Rr, P in ((rig.left, R1, P1), (rig.right, R2, P2)):
-        maps.append(cv2.initUndistortRectifyMap(cam.K, cam.dist, Rr, P[:, :3], size, cv2.CV_32FC1))
-    return Rectification(R1=R1, R2=R2, P1=P1, P2=P2, size=size, map_left=maps[0], map_right=maps[1])
+        mx, my = cv2.initUndistortRectifyMap(cam.K, cam.dist, Rr, P[:, :3], size, cv2.CV_32FC1)
+        maps.append((mx, my))
+        fast.append(cv2.convertMaps(mx, my, cv2.CV_16SC2))
+        w, h = cam.size
+        valid.append((mx >= 1) & (mx <= w - 2) & (my >= 1) & (my <= h - 2))
+    return Rectification(R1=R1, R2=R2, P1=P1, P2=P2, size=size, map_left=maps[0], map_right=maps[1],
+                         fast_left=fast[0], fast_right=fast[1], valid_left=valid[0], valid_right=valid[1])
 
 
 def _centre_ny(cam, Rr) -> float:
@@ -149,12 +160,16 @@ def rectify_image(rect: Rectification, camera: str, image: np.ndarray,
     image : (H, W) or (H, W, 3) array (any dtype cv2.remap takes); returns the same dtype,
     shape (rect.size[1], rect.size[0], ...).
     """
-    mx, my = rect.maps(camera)
+    fast = rect.fast_left if camera == "left" else rect.fast_right
+    mx, my = fast if (fast is not None and interpolation == cv2.INTER_LINEAR) else rect.maps(camera)
     return cv2.remap(image, mx, my, interpolation, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
 def rectified_valid(rect: Rectification, camera: str, raw_size: tuple[int, int]) -> np.ndarray:
     """(H, W) bool: rectified pixels whose source lies inside the raw image (with 1 px margin)."""
+    cached = rect.valid_left if camera == "left" else rect.valid_right
+    if cached is not None:  # computed for the rig's own camera size
+        return cached
     mx, my = rect.maps(camera)
     w, h = raw_size
     return (mx >= 1) & (mx <= w - 2) & (my >= 1) & (my <= h - 2)

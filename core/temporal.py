@@ -273,6 +273,46 @@ class SyntheticFace:
         return xyz.reshape(h, w, 3)
 
 
+def surface_distance(face: SyntheticFace, points: np.ndarray, t: float, step_mm: float = 0.4) -> np.ndarray:
+    """Unsigned point-to-surface distance (mm) of ``points`` ((N, 3)) to ``face`` at time ``t``.
+
+    The surface is sampled every ``step_mm`` in material coordinates; each point is measured against the
+    tangent plane of its nearest sample (exact to O(step^2 / curvature radius)).
+    """
+    from scipy.spatial import cKDTree
+
+    ga = np.arange(-face.width_mm / 2, face.width_mm / 2, step_mm)
+    gb = np.arange(-face.height_mm / 2, face.height_mm / 2, step_mm)
+    A, B = np.meshgrid(ga, gb)
+    keep = face.domain(A, B)
+    A, B = A[keep], B[keep]
+    S = face.surface(A, B, t)
+    e = 1e-3
+    n = np.cross(face.surface(A + e, B, t) - S, face.surface(A, B + e, t) - S)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    d, j = cKDTree(S).query(np.asarray(points, np.float64), k=1)
+    plane = np.abs(np.einsum("ij,ij->i", np.asarray(points, np.float64) - S[j], n[j]))
+    # beyond the sampled border the tangent plane lies: fall back to the distance to the sample
+    return np.where(d < 2 * step_mm, plane, d)
+
+
+def completeness(face: SyntheticFace, points: np.ndarray, t: float, seen_ab: np.ndarray,
+                 cell_mm: float = 1.0, within_mm: float = 1.0) -> float:
+    """Share of the surface seen (material coordinates ``seen_ab`` (M, 2) of any camera/frame) that has a
+    point of ``points`` within ``within_mm`` at time ``t``; the surface is binned in ``cell_mm`` cells."""
+    from scipy.spatial import cKDTree
+
+    ab = seen_ab[np.all(np.isfinite(seen_ab), axis=1)]
+    cells = np.unique(np.floor(ab / cell_mm).astype(np.int64), axis=0)
+    centres = (cells + 0.5) * cell_mm
+    centres = centres[face.domain(centres[:, 0], centres[:, 1])]
+    S = face.surface(centres[:, 0], centres[:, 1], t)
+    if len(points) == 0:
+        return 0.0
+    d, _ = cKDTree(np.asarray(points, np.float64)).query(S, k=1, distance_upper_bound=within_mm)
+    return float(np.mean(np.isfinite(d)))
+
+
 @dataclass
 class SyntheticFrame:
     """One synthetic frame: per camera the noisy maps, the exact points and the material coordinates."""
@@ -325,3 +365,76 @@ def synthetic_frame(face: SyntheticFace, cameras: dict[str, SyntheticCamera], in
         truth_ab[name] = ab
         outl[name] = om
     return SyntheticFrame(index, t, maps, truth_xyz, truth_ab, outl)
+
+
+# ----------------------------------------------------------------------------------------------------
+# robust local statistics on organised maps
+# ----------------------------------------------------------------------------------------------------
+
+from numba import njit, prange  # noqa: E402
+
+
+@njit(cache=True, parallel=True)
+def _nanmedian_filter(img, radius, min_count, out):
+    H, W = img.shape
+    n = (2 * radius + 1) ** 2
+    for i in prange(H):
+        buf = np.empty(n, np.float32)
+        for j in range(W):
+            if not np.isfinite(img[i, j]):
+                out[i, j] = np.nan
+                continue
+            k = 0
+            for ii in range(max(0, i - radius), min(H, i + radius + 1)):
+                for jj in range(max(0, j - radius), min(W, j + radius + 1)):
+                    v = img[ii, jj]
+                    if np.isfinite(v):
+                        buf[k] = v
+                        k += 1
+            if k < min_count:
+                out[i, j] = np.nan
+                continue
+            s = np.sort(buf[:k])
+            out[i, j] = s[k // 2] if k % 2 else 0.5 * (s[k // 2 - 1] + s[k // 2])
+
+
+def nanmedian_filter(img: np.ndarray, radius: int = 2, min_count: int = 5) -> np.ndarray:
+    """Median of the finite values in each ``(2 radius + 1)^2`` window of a finite pixel.
+
+    img : (H, W) float ndarray, NaN where invalid.  Returns (H, W) float32; NaN where ``img`` is NaN or the
+    window holds fewer than ``min_count`` finite values (too little support to call anything an outlier).
+    """
+    img = np.ascontiguousarray(img, np.float32)
+    if img.ndim != 2:
+        raise ValueError(f"img must be (H, W), got {img.shape}")
+    if radius < 1:
+        raise ValueError(f"radius must be >= 1, got {radius}")
+    out = np.empty_like(img)
+    _nanmedian_filter(img, int(radius), int(min_count), out)
+    return out
+
+
+def normal_map(xyz: np.ndarray, valid: np.ndarray, radius: int = 2) -> np.ndarray:
+    """Unit surface normals of an organised map from box-smoothed central differences ``radius`` px apart.
+
+    xyz : (H, W, 3) float mm (NaN where invalid); valid : (H, W) bool.
+    Returns (H, W, 3) float32, NaN where a difference leaves the valid region.
+    """
+    import cv2
+
+    v = valid & np.all(np.isfinite(xyz), axis=2)
+    k = 2 * radius + 1
+    w = cv2.boxFilter(v.astype(np.float32), -1, (k, k), normalize=False)
+    s = cv2.boxFilter(np.where(v[..., None], xyz, 0).astype(np.float32), -1, (k, k), normalize=False)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        sm = s / w[..., None]
+    sm[~v] = np.nan
+    r = radius
+    du = np.full_like(sm, np.nan)
+    dv = np.full_like(sm, np.nan)
+    du[:, r:-r] = sm[:, 2 * r:] - sm[:, :-2 * r]
+    dv[r:-r] = sm[2 * r:] - sm[:-2 * r]
+    n = np.cross(du, dv)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        n /= np.linalg.norm(n, axis=2, keepdims=True)
+    return n.astype(np.float32)

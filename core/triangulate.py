@@ -27,9 +27,8 @@ def triangulate_rays(o1: np.ndarray, d1: np.ndarray, o2: np.ndarray, d2: np.ndar
         t = np.where(ok, (e - b * dd) / den, np.nan)
     p1 = o1 + s[..., None] * d1
     p2 = o2 + t[..., None] * d2
-    pts = 0.5 * (p1 + p2)
-    gap = np.linalg.norm(p1 - p2, axis=-1)
-    bad = ~ok | (s <= 0) | (t <= 0)
-    pts[bad] = np.nan
-    gap[bad] = np.nan
+    with np.errstate(invalid="ignore"):
+        bad = ~ok | ~(s > 0) | ~(t > 0)
+    pts = np.where(bad[..., None], np.nan, 0.5 * (p1 + p2))
+    gap = np.where(bad, np.nan, np.linalg.norm(p1 - p2, axis=-1))
     return pts, gap

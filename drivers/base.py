@@ -135,6 +135,12 @@ class Camera(Protocol):
     def supports_timestamps(self) -> bool:
         """True where images carry the device's exposure timestamps."""
 
+    @property
+    def trigger_mode(self) -> str:
+        """"software" (expose on `trigger()`), "hardware" (on a line, e.g. the projector's sync
+        output) or "free" (free running: the capture loop picks the images exposed after a pattern
+        settled)."""
+
     def start(self) -> None: ...
 
     def stop(self) -> None: ...
@@ -153,11 +159,13 @@ class Camera(Protocol):
 
 
 class Clock(Protocol):
-    """The time base devices share: ``now_ns()`` and ``sleep(s)``."""
+    """The time base devices share: ``now_ns()``, ``sleep(s)``, ``sleep_until(t_ns)``."""
 
     def now_ns(self) -> int: ...
 
     def sleep(self, seconds: float) -> None: ...
+
+    def sleep_until(self, t_ns: int) -> None: ...
 
 
 class HostClock:
@@ -169,6 +177,9 @@ class HostClock:
     def sleep(self, seconds: float) -> None:
         if seconds > 0:
             time.sleep(seconds)
+
+    def sleep_until(self, t_ns: int) -> None:
+        self.sleep((t_ns - time.monotonic_ns()) / 1e9)
 
 
 class Lifecycle:

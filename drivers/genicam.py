@@ -237,8 +237,8 @@ class GenICamCamera(Lifecycle):
         return bool(self._timestamps)
 
     @property
-    def free_running(self) -> bool:
-        return self._trigger == "free"
+    def trigger_mode(self) -> str:
+        return {"free": "free", "software": "software"}.get(self._trigger, "hardware")
 
     # -- lifecycle
     def start(self) -> None:

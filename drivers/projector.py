@@ -7,7 +7,8 @@ response is given. ``show()`` draws, swaps with vsync and returns a `DisplayEven
 counter and the host time right after the swap.
 
 Headless: ``headless=True`` uses pyglet's EGL headless display (a fake 1920x1080 screen); glfw
-needs an X display (its null platform works only with OSMesa, where moderngl finds no GL). Otherwise the window opens on the X display in ``DISPLAY`` (a real one, or Xvfb).
+needs an X display (its null platform works only with OSMesa, where moderngl finds no GL).
+Otherwise the window opens on the X display in ``DISPLAY`` (a real one, or Xvfb).
 """
 from __future__ import annotations
 
@@ -216,7 +217,13 @@ class WindowProjector(Lifecycle):
     def _setup_gl(self) -> None:
         import moderngl
 
-        self._ctx = ctx = moderngl.create_context(require=330)
+        # Wrap the window's current context (EGL or GLX, whichever is current). moderngl's
+        # create_context() does this only while no other context was made in the process (the
+        # simulator's makes one); init_context always does, and it needs no GLX when headless.
+        moderngl.init_context()
+        self._ctx = ctx = moderngl.get_context()
+        if ctx.version_code < 330:
+            raise DeviceError(f"{self._name}: OpenGL 3.3 needed, the window has {ctx.version_code}")
         w, h = self._size
         self._prog = ctx.program(vertex_shader=_VERTEX, fragment_shader=_FRAGMENT)
         self._prog["height"].value = h

@@ -70,7 +70,7 @@ class V4L2Camera(Lifecycle):
     supports_software_trigger = property(lambda self: False)
     supports_hardware_trigger = property(lambda self: False)
     supports_timestamps = property(lambda self: False)
-    free_running = property(lambda self: True)
+    trigger_mode = property(lambda self: "free")
 
     def start(self) -> None:
         import cv2

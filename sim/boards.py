@@ -176,7 +176,14 @@ class BoardSimulator:
         if self.options.supersample < 1:
             raise ValueError(f"supersample must be >= 1, got {self.options.supersample}")
         z = float(sim_rig.subject_point[2])
-        self.distance_mm = tuple(distance_mm) if distance_mm is not None else (max(z - 250.0, 150.0), z + 200.0)
+        if distance_mm is None:
+            # nearest: where the pattern's diagonal still fits the image's shorter side
+            f = min(sim_rig.left.K[0, 0], sim_rig.right.K[0, 0])
+            feats = _feature_points(board)
+            diag = float(np.linalg.norm(feats.max(0) - feats.min(0)))
+            near = max(z - 250.0, 0.9 * diag * f / min(min(sim_rig.left.size), min(sim_rig.right.size)))
+            distance_mm = (near, max(z + 200.0, near + 200.0))
+        self.distance_mm = tuple(float(d) for d in distance_mm)
         if not 0 < self.distance_mm[0] < self.distance_mm[1]:
             raise ValueError(f"distance_mm must be (near, far) with 0 < near < far, got {distance_mm}")
         self.max_tilt_rad = math.radians(max_tilt_deg)
@@ -245,7 +252,10 @@ class BoardSimulator:
 
         command : the uniform level the projector shows, 0..1 (1: white).
         """
-        rng = np.random.default_rng(rng)
+        return self.add_noise(self.render_clean(camera, pose, command), np.random.default_rng(rng))
+
+    def render_clean(self, camera: str, pose: BoardPose, command: float = 1.0) -> np.ndarray:
+        """(H, W) float32 noiseless image, grey levels (what ``render`` adds noise to)."""
         o = self.options
         cam = self._rays[camera]
         Rc, Tc = self.sim_rig.pose(camera)
@@ -299,7 +309,11 @@ class BoardSimulator:
         img = (o.exposure * 255.0) * refl.astype(np.float32) * light
         if o.blur_sigma_px > 0:
             img = cv2.GaussianBlur(img, (0, 0), o.blur_sigma_px)
-        img += rng.standard_normal(img.shape, dtype=np.float32) * np.float32(o.noise_sigma)
+        return img
+
+    def add_noise(self, clean: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Read noise and 8-bit quantisation of a noiseless float image: (H, W) uint8."""
+        img = clean + rng.standard_normal(clean.shape, dtype=np.float32) * np.float32(self.options.noise_sigma)
         return np.clip(np.round(img), 0, 255).astype(np.uint8)
 
     def _reflectance(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -409,7 +423,7 @@ class CalibrationScene:
     """
 
     def __init__(self, sim_rig: SimRig, board: Board, *, n_poses: int = 20, seed: int = 0,
-                 hold_frames: float = 3.0, move_frames: float = 1.0, options: ViewOptions | None = None):
+                 hold_frames: float = 1.5, move_frames: float = 0.5, options: ViewOptions | None = None):
         if hold_frames <= 0 or move_frames < 0:
             raise ValueError("hold_frames must be > 0 and move_frames >= 0")
         self.sim = BoardSimulator(sim_rig, board, options)
@@ -419,6 +433,7 @@ class CalibrationScene:
         self.mode = "board"
         self._wall: RampWall | None = None
         self._renders = 0
+        self._clean: dict = {}
 
     def pose_at(self, t_frames: float) -> BoardPose:
         cycle = self.hold + self.move
@@ -441,8 +456,17 @@ class CalibrationScene:
             if self._wall is None:
                 self._wall = RampWall(self.sim.sim_rig, noise_sigma=self.sim.options.noise_sigma)
             return {c: self._wall.render(c, command, rng) for c in CAMERAS}
-        pose = self.pose_at(t_frames)
-        return {c: self.sim.render(c, pose, rng, command) for c in CAMERAS}
+        pose, key = self.pose_at(t_frames), None
+        cycle = self.hold + self.move
+        if float(t_frames) % cycle <= self.hold:  # a held pose: reuse its noiseless render
+            key = (int(float(t_frames) // cycle) % len(self.poses), round(command, 4))
+        if key is None or key not in self._clean:
+            clean = {c: self.sim.render_clean(c, pose, command) for c in CAMERAS}
+            if key is not None:
+                self._clean = {key: clean}
+        else:
+            clean = self._clean[key]
+        return {c: self.sim.add_noise(clean[c], rng) for c in CAMERAS}
 
 
 def open_sim_devices(sim_rig: SimRig, board: Board, *, seed: int = 0, n_poses: int = 20, **scene_kw):

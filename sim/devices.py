@@ -11,7 +11,7 @@ altogether after ``stall_after_images``). Images come from the SIM renderer:
 ``t_frames`` is scene time in frames (``scene_rate_hz`` frames per simulated second).
 
 `SimClock` is virtual by default: ``sleep`` advances it at once, so a simulated scan runs as fast
-as the renderer draws; ``realtime=True`` follows the host clock.
+as the renderer draws; ``realtime=True`` paces it to the host clock (never faster than real time).
 """
 from __future__ import annotations
 
@@ -27,7 +27,13 @@ from fringescan.drivers.base import (CapturedImage, DeviceError, DeviceTimeout, 
 
 
 class SimClock:
-    """Shared time base of the simulated devices, ns. Virtual (sleep jumps) unless ``realtime``."""
+    """Shared time base of the simulated devices, ns.
+
+    Virtual by default: ``sleep`` advances it at once, so the simulated rig runs as fast as the
+    renderer draws. ``realtime=True`` paces it to the host clock: ``sleep`` also waits until the host
+    has caught up, so the rig never runs faster than real time; time spent rendering does not move
+    the scene (a renderer slower than real time makes the whole rig slower, not the subject faster).
+    """
 
     def __init__(self, *, realtime: bool = False) -> None:
         self.realtime = realtime
@@ -36,19 +42,22 @@ class SimClock:
         self._origin_ns = time.monotonic_ns()
 
     def now_ns(self) -> int:
-        if self.realtime:
-            return time.monotonic_ns() - self._origin_ns
         with self._lock:
             return self._t_ns
 
     def sleep(self, seconds: float) -> None:
         if seconds <= 0:
             return
+        with self._lock:
+            self._t_ns += int(round(seconds * 1e9))
+            target = self._t_ns
         if self.realtime:
-            time.sleep(seconds)
-        else:
-            with self._lock:
-                self._t_ns += int(round(seconds * 1e9))
+            lag_s = (target - (time.monotonic_ns() - self._origin_ns)) / 1e9
+            if lag_s > 0:
+                time.sleep(lag_s)
+            else:  # behind real time: take the host's pace from here on
+                with self._lock:
+                    self._origin_ns = time.monotonic_ns() - self._t_ns
 
     def sleep_until(self, t_ns: int) -> None:
         self.sleep((t_ns - self.now_ns()) / 1e9)
@@ -252,7 +261,7 @@ class SimCamera(Lifecycle):
     supports_software_trigger = property(lambda self: True)
     supports_hardware_trigger = property(lambda self: True)
     supports_timestamps = property(lambda self: True)
-    free_running = property(lambda self: False)
+    trigger_mode = property(lambda self: "software")
 
     def start(self) -> None:
         self._begin_start()

@@ -64,9 +64,9 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     v = np.asarray(vertices, np.float64)
     tri = v[faces]
     fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    n = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(n, faces[:, k], fn)
+    idx = np.asarray(faces, np.int64).T.reshape(-1)          # corners, grouped by corner slot
+    w = np.tile(fn, (3, 1))
+    n = np.stack([np.bincount(idx, weights=w[:, c], minlength=len(v)) for c in range(3)], 1)
     norm = np.linalg.norm(n, axis=1, keepdims=True)
     return (n / np.maximum(norm, 1e-12)).astype(np.float32)
 

@@ -207,6 +207,18 @@ layout(location = 0) out float out_id;   // exact for ids below 2^24
 void main() { out_id = float(gl_PrimitiveID + 1); }
 """
 
+_POOL = None
+
+
+def _pool():
+    global _POOL
+    if _POOL is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _POOL = ThreadPoolExecutor(max_workers=2, thread_name_prefix="sim-camera")
+    return _POOL
+
+
 def _mat(m: np.ndarray) -> bytes:
     """numpy (row-major) 3x3 -> GLSL mat3 bytes (column-major)."""
     return np.ascontiguousarray(np.asarray(m, np.float32).T).tobytes()
@@ -506,12 +518,10 @@ class Renderer:
         prog = self._shade[npat]
         self._set_proj_uniforms(prog)
         prog["proj_centre"].write(_vec(p.centre))
-        prog["ref_dist"].value = float(p.reference_distance_mm)
-        prog["ambient"].value = float(self.options.ambient)
-        prog["profile_1d"].value = int(profile_1d)
-        prog["shadow_map"].value = 0
-        prog["albedo"].value = 1
-        prog["patterns"].value = 2
+        for key, value in (("ref_dist", float(p.reference_distance_mm)), ("ambient", float(self.options.ambient)),
+                           ("profile_1d", int(profile_1d)), ("shadow_map", 0), ("albedo", 1), ("patterns", 2)):
+            if key in prog:  # a uniform the compiler found unused is not there
+                prog[key].value = value
         comps = 3 if self.options.color else 1
         result = {}
         for name, tgt in self._targets.items():
@@ -537,19 +547,24 @@ class Renderer:
         return result
 
     def _to_camera(self, radiance: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
-        """Linear radiance -> camera image (exposure, defocus, noise, quantisation)."""
+        """Linear radiance -> camera image: exposure, defocus, shot + read noise, rounding, clipping."""
         o = self.options
         full = 255.0 if o.bit_depth == 8 else 65535.0
-        dn = radiance * np.float32(o.exposure * full)
+        dn = np.multiply(radiance, np.float32(o.exposure * full), dtype=np.float32)
         if o.camera_blur_px > 0:
             dn = cv2.GaussianBlur(dn, (0, 0), o.camera_blur_px)
         if o.noise and rng is not None:
-            var = np.float32((o.read_noise_dn * full / 255.0) ** 2)
-            if o.full_well_e > 0:
-                var = var + np.maximum(dn, 0) * np.float32(full / o.full_well_e)
-            dn = dn + np.sqrt(var) * rng.standard_normal(dn.shape, dtype=np.float32)
-        out = np.clip(np.rint(dn), 0, full)
-        return out.astype(np.uint8 if o.bit_depth == 8 else np.uint16)
+            # variance in DN^2: read noise, plus signal / gain for shot noise (gain in e-/DN)
+            sigma = np.maximum(dn, 0) if o.full_well_e > 0 else np.zeros_like(dn)
+            sigma *= np.float32(full / o.full_well_e) if o.full_well_e > 0 else np.float32(0)
+            sigma += np.float32((o.read_noise_dn * full / 255.0) ** 2)
+            np.sqrt(sigma, out=sigma)
+            noise = rng.standard_normal(dn.shape, dtype=np.float32)
+            noise *= sigma
+            dn += noise
+        np.rint(dn, out=dn)
+        np.clip(dn, 0, full, out=dn)
+        return dn.astype(np.uint8 if o.bit_depth == 8 else np.uint16)
 
     def render_images(self, t: float, projector_image="white", seed=None) -> dict[str, np.ndarray]:
         """What both cameras grab at time t while the projector shows ``projector_image``.
@@ -576,11 +591,15 @@ class Renderer:
         if key not in self._profiles:
             self._profiles[key] = self._profile_texture(self.fringe_profiles(PATTERNS))
         lin = self._render(float(index), self._profiles[key], 3, 1)
-        trip = {}
-        for ci, name in enumerate(CAMERAS):
-            imgs = [self._to_camera(lin[name][k], np.random.default_rng([self.options.seed, int(index), ci, k]))
-                    for k in range(3)]
-            trip[name] = Triplet(*imgs)
+        jobs = [(ci, name, k) for ci, name in enumerate(CAMERAS) for k in range(3)]
+
+        def camera(job):
+            ci, name, k = job
+            return self._to_camera(lin[name][k], np.random.default_rng([self.options.seed, int(index), ci, k]))
+
+        # numpy and OpenCV release the GIL in the big array operations: two threads use both cores
+        imgs = list(_pool().map(camera, jobs))
+        trip = {name: Triplet(*imgs[3 * ci: 3 * ci + 3]) for ci, name in enumerate(CAMERAS)}
         meta = {"t": index / self.options.frame_rate_hz}
         return StereoFrame(int(index), trip["left"], trip["right"], meta)
 
@@ -633,20 +652,28 @@ class Renderer:
             best = np.full(len(rays), np.nan)
             best_tri = np.full(len(rays), -1, np.int64)
             ri, ci = (a.ravel() for a in np.mgrid[0:h, 0:w])
-            # the triangle rasterised at the pixel first, then its neighbours for rays the nearest triangle misses
-            for dx, dy in [(0, 0), (1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (-1, -1), (1, -1), (-1, 1)]:
-                todo = np.flatnonzero(np.isnan(best))
-                if todo.size == 0:
-                    break
-                cc = np.clip(ci[todo] + dx, 0, ids.shape[1] - 1)
-                rr = np.clip(ri[todo] + dy, 0, ids.shape[0] - 1)
-                tri = ids[rr, cc].astype(np.int64) - 1
-                has = tri >= 0
-                todo, tri = todo[has], tri[has]
-                z = _ray_triangle_depth(d[todo], Vc[F[tri]])
-                ok = np.isfinite(z)
-                best[todo[ok]] = z[ok]
-                best_tri[todo[ok]] = tri[ok]
+            # the triangle rasterised at the pixel centre first
+            tri0 = ids.reshape(-1).astype(np.int64) - 1
+            todo = np.flatnonzero(tri0 >= 0)
+            z = _ray_triangle_depth(d[todo], Vc[F[tri0[todo]]])
+            ok = np.isfinite(z)
+            best[todo[ok]] = z[ok]
+            best_tri[todo[ok]] = tri0[todo[ok]]
+            # the rasteriser snaps vertices to 1/256 px: a ray just past an edge belongs to a
+            # neighbour, possibly a sliver covering no pixel centre; search the triangles around
+            # the vertices of those rasterised in the 3x3 neighbourhood
+            miss = np.flatnonzero(np.isnan(best) & (nd_max3(ids).reshape(-1) > 0))
+            if miss.size:
+                ring = _vertex_triangles(F, len(V))
+                for i in miss:
+                    y, x = divmod(int(i), w)
+                    near = ids[max(y - 1, 0):y + 2, max(x - 1, 0):x + 2].reshape(-1).astype(np.int64) - 1
+                    near = near[near >= 0]
+                    cand = np.unique(np.concatenate([ring(F[t]) for t in np.unique(near)]))
+                    zc = _ray_triangle_depth(np.repeat(d[i:i + 1], len(cand), 0), Vc[F[cand]])
+                    if np.any(np.isfinite(zc)):
+                        k = int(np.nanargmin(zc))
+                        best[i], best_tri[i] = zc[k], cand[k]
             depth = best.reshape(h, w)
             Xc = d * best[:, None]
             Xl = (Xc - tgt.T) @ tgt.R        # = R^T (Xc - T), row-wise
@@ -690,9 +717,31 @@ class Renderer:
         return {k: v["depth"] for k, v in self.truth_maps(t).items()}
 
 
-def _ray_triangle_depth(d: np.ndarray, tri: np.ndarray, plane_only: bool = False, eps: float = 1e-9) -> np.ndarray:
+def nd_max3(a: np.ndarray) -> np.ndarray:
+    """3x3 maximum filter (edges replicated)."""
+    return cv2.dilate(np.ascontiguousarray(a, np.float32), np.ones((3, 3), np.uint8))
+
+
+def _vertex_triangles(F: np.ndarray, n_vertices: int):
+    """A function giving the triangles incident to any of the given vertex indices."""
+    flat = F.reshape(-1)
+    order = np.argsort(flat, kind="stable")
+    starts = np.searchsorted(flat[order], np.arange(n_vertices + 1))
+    tri_of = order // 3
+
+    def ring(vertices: np.ndarray) -> np.ndarray:
+        return np.concatenate([tri_of[starts[v]:starts[v + 1]] for v in vertices])
+
+    return ring
+
+
+def _ray_triangle_depth(d: np.ndarray, tri: np.ndarray, plane_only: bool = False, eps: float = 1e-3) -> np.ndarray:
     """Ray parameter s with the hit at ``s * d`` for rays from the origin along d (N, 3) and triangles
-    (N, 3, 3); NaN where the ray misses (unless ``plane_only``: the triangle's plane)."""
+    (N, 3, 3); NaN where the ray misses (unless ``plane_only``: the triangle's plane).
+
+    ``eps`` (barycentric) accepts rays grazing past an edge: the rasteriser gives each pixel the
+    triangle covering its centre in float32, and the neighbour across that edge may be a sliver
+    covering no pixel centre at all; its plane is then the surface to within eps x edge length."""
     out = np.full(len(d), np.nan)
     for lo in range(0, len(d), 400_000):
         sl = slice(lo, lo + 400_000)

@@ -245,7 +245,8 @@ class SimRig:
                 period_camera_px: float | None = None, **projector_kw) -> "SimRig":
         """A rig like the paper's: 1600x1200 cameras (16 mm lens, 5.86 um pixels: f = 2730 px at that
         size, scaled with the width), ``baseline_mm`` apart along the left camera's x, each turned
-        towards the subject by ``toe_in_deg`` (0 = parallel), the subject ``subject_distance_mm``
+        towards the subject by ``toe_in_deg`` (0 = parallel; the optical axes meet at the subject for
+        atan(baseline / 2 / distance), 7.3 degrees by default; more turns it off-centre), the subject ``subject_distance_mm``
         ahead of the baseline's midpoint, the projector above the midpoint (``projector_offset_mm``
         in the rig frame, x right, y down, z forward) looking at the subject, rolled slightly.
 

@@ -171,7 +171,7 @@ class _HeadBase:
 @lru_cache(maxsize=2)
 def head_base(subdivisions: int = 2, smooth_iterations: int = 8) -> _HeadBase:
     """Load james (sim/assets/james), subdivide ``subdivisions`` times and Taubin-smooth it so the
-    surface is smooth at camera resolution (~0.7 mm between vertices after two levels)."""
+    surface is smooth at camera resolution (~1.1 mm between vertices after two levels)."""
     pos, uvs, fp, ft = load_obj(JAMES / "james.obj")
     for _ in range(subdivisions):
         pos, fp_new = midpoint_subdivide(pos, fp)

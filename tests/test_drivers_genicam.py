@@ -37,6 +37,7 @@ def test_two_cameras_stream_at_once_with_format_conversion():
             assert s == sorted(s) and len(set(s)) == 3
         assert not left.supports_timestamps
         assert not left.supports_software_trigger  # viky has no trigger nodes
+        assert left.trigger_mode == "free"
 
 
 def test_fetch_timeout_then_stop_and_restart():

@@ -21,7 +21,8 @@ from fringescan.core.patterns import pattern_image, inverse_response_lut
 from fringescan.drivers.base import DeviceError
 from fringescan.drivers.projector import WindowProjector, list_monitors
 
-backend, headless, period, phase0, gamma, screenshot = sys.argv[1], sys.argv[2] == "1", float(sys.argv[3]), float(sys.argv[4]), float(sys.argv[5]), sys.argv[6] == "1"
+backend, headless, screenshot = sys.argv[1], sys.argv[2] == "1", sys.argv[6] == "1"
+period, phase0, gamma = (float(v) for v in sys.argv[3:6])
 inv = inverse_response_lut((np.arange(256) / 255.0) ** gamma) if gamma != 1 else None
 report = {"monitors": list_monitors(backend, headless=headless)}
 try:

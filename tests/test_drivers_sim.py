@@ -122,3 +122,20 @@ def test_stalled_camera_and_lifecycle(world):
         cam.start()
     with pytest.raises(DeviceError, match="closed"):
         projector.start()
+
+
+def test_realtime_clock_never_runs_ahead_of_the_host_and_render_time_does_not_move_the_scene():
+    import time
+
+    clock = SimClock(realtime=True)
+    t0 = time.monotonic()
+    clock.sleep(0.05)
+    assert time.monotonic() - t0 >= 0.05 and clock.now_ns() == 50_000_000
+    time.sleep(0.1)  # a slow render: the host runs ahead
+    t1 = time.monotonic()
+    clock.sleep(0.01)
+    assert time.monotonic() - t1 < 0.05  # no waiting: already behind real time
+    assert clock.now_ns() == 60_000_000  # simulated time moved by what was slept only
+    t2 = time.monotonic()
+    clock.sleep(0.03)  # paced again from the new origin
+    assert time.monotonic() - t2 >= 0.03 and clock.now_ns() == 90_000_000

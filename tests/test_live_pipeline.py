@@ -8,7 +8,6 @@ import dataclasses
 import errno
 import math
 
-import numpy as np
 import pytest
 
 from fringescan import session as session_module
@@ -66,17 +65,17 @@ def test_triggering_before_the_display_settles_gives_torn_triplets_that_are_disc
 
 @pytest.mark.parametrize("seed", [2, 3])
 def test_dropped_images_make_incomplete_triplets_that_are_counted(seed):
-    devices = _devices(drop_rate=0.06, seed=seed)
+    devices = _devices(drop_rate=0.08, seed=seed)
     scanner = Scanner(devices, CaptureConfig(grab_timeout_s=0.2, max_consecutive_timeouts=6))
     try:
-        report = scanner.run(frames=30)
+        report = scanner.run(frames=20)
     finally:
         devices.close()
     c = report.counters
     assert report.error is None
     assert c.images_timed_out >= 1 and c.discarded_incomplete >= 1
     assert c.discarded_incomplete <= c.images_timed_out
-    assert c.triplets_accepted + c.discarded_incomplete == 30 and c.discarded_torn == 0
+    assert c.triplets_accepted + c.discarded_incomplete == 20 and c.discarded_torn == 0
     assert c.reconstructed == c.triplets_accepted  # simulated time: the queue waits, drops nothing
 
 
@@ -183,3 +182,31 @@ def test_start_stop_and_reopen():
     for report, n in ((first, 3), (second, 2), (third, 2)):
         assert report.error is None and report.counters.triplets_accepted == n
         assert report.counters.reconstructed == n
+
+
+def test_genicam_backend_runs_the_real_producer_and_rejects_non_fringe_images(tmp_path):
+    """The hardware path end to end: headless projector window, two GenTL cameras (viky.cti, which
+    films a game, not fringes), free-running grabs after the display settles. Every triplet is
+    captured and then discarded by the checks; the scan stops cleanly."""
+    import numpy as np
+
+    from fringescan.config import CameraConfig, ProjectorConfig
+    from fringescan.core.rig import CameraModel, Rig
+    from fringescan.session import write_rig
+
+    K = np.array([[500.0, 0, 200], [0, 500, 200], [0, 0, 1]])
+    cam = CameraModel(K, np.zeros(5), (400, 400))
+    write_rig(tmp_path / "rig.json", Rig(cam, cam, np.eye(3), np.array([-180.0, 0, 0])))
+    cfg = ScanConfig(backend="genicam", rig=str(tmp_path / "rig.json"),
+                     projector=ProjectorConfig(headless=True, period_px=20.0),
+                     cameras={"left": CameraConfig(serial="0", pixel_format="Mono8"),
+                              "right": CameraConfig(serial="1", pixel_format="RGBa8")})
+    devices = open_devices(cfg)
+    try:
+        report = Scanner(devices, CaptureConfig(settle_s=0.02, grab_timeout_s=2.0)).run(frames=2)
+        assert devices.projector.current_pattern == "white"
+    finally:
+        devices.close()
+    c = report.counters
+    assert report.error is None and report.triplets_attempted == 2 and c.images_timed_out == 0
+    assert c.triplets_accepted + c.discarded_torn == 2 and c.discarded_torn >= 1

@@ -35,7 +35,10 @@ def run(args: argparse.Namespace) -> int:
 
         report = replay_session(args.session, on_result=on_result, fuser=fuser, rig=rig,
                                 frames=args.frames or None)
+        viewer.flush_recording(rec, timeout_s=5.0)
+        print(report.summary(), file=sys.stderr, flush=True)
+        if getattr(args, "serve", False):
+            viewer.serve_until_interrupted(rec)
     finally:
         viewer.close_recording(rec, timeout_s=2.0)
-    print(report.summary(), file=sys.stderr)
     return 130 if report.interrupted else 0

@@ -69,7 +69,14 @@ def run(args: argparse.Namespace) -> int:
         scanner = Scanner(devices, cfg.capture, fuser=fuser, record=record)
         rec = viewer.open_recording(args)
         sink = ViewerSink(rec, devices.rig, scanner.counters)
-        scanner.worker.on_result = sink
+
+        def on_result(item, result, fused, timings):
+            latency_ms = sink(item, result, fused, timings)
+            print(f"frame {item.frame.index}: {len(result.cloud)} points, latency {latency_ms:.0f} ms",
+                  file=sys.stderr, flush=True)
+            return latency_ms
+
+        scanner.worker.on_result = on_result
         print(f"scanning with the {cfg.backend} rig"
               + (f" ({cfg.sim.scene}, {cfg.sim.size[0]}x{cfg.sim.size[1]})" if cfg.backend == "sim" else "")
               + (f", {args.frames} triplets" if args.frames else ", Ctrl-C to stop"), file=sys.stderr, flush=True)
@@ -77,14 +84,18 @@ def run(args: argparse.Namespace) -> int:
         if report.error:
             sink.message(report.error, level="ERROR")
         t0 = time.monotonic()
-        viewer.close_recording(rec, timeout_s=max(0.2, cfg.capture.shutdown_timeout_s - report.shutdown_s))
-        rec = None
+        viewer.flush_recording(rec, timeout_s=max(0.2, cfg.capture.shutdown_timeout_s - report.shutdown_s))
         report.shutdown_s += time.monotonic() - t0
+        devices.close()
+        print(report.summary(), file=sys.stderr, flush=True)
+        if getattr(args, "serve", False):
+            viewer.serve_until_interrupted(rec)
+        viewer.close_recording(rec, timeout_s=0.5)
+        rec = None
     finally:
         if rec is not None:
             viewer.close_recording(rec, timeout_s=0.5)
         devices.close()
-    print(report.summary(), file=sys.stderr)
     if report.interrupted:
         print("stopped by Ctrl-C", file=sys.stderr)
     if report.error:

@@ -37,7 +37,8 @@ def add_parser(p: argparse.ArgumentParser) -> None:
                    help="projector blur sigma, projector pixels")
     p.add_argument("--camera-blur", type=float, default=0.3, metavar="PX", help="camera blur sigma, pixels")
     p.add_argument("--pixelated", action="store_true", help="projector shows square pixels, not a continuous sine")
-    p.add_argument("--supersample", type=int, default=2, help="anti-aliasing sub-samples per pixel and axis")
+    p.add_argument("--msaa", type=int, default=4, choices=(0, 4),
+                   help="anti-aliasing coverage samples per pixel (0 = off; llvmpipe offers 4)")
     p.add_argument("--no-truth", action="store_true", help="write the session only")
 
 
@@ -59,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
                          pixelated=args.pixelated)
     options = RenderOptions(seed=args.seed, bit_depth=args.bit_depth, color=args.color, ambient=args.ambient,
                             read_noise_dn=args.read_noise, noise=not args.no_noise,
-                            camera_blur_px=args.camera_blur, supersample=args.supersample)
+                            camera_blur_px=args.camera_blur, msaa_samples=args.msaa)
     t0 = time.perf_counter()
     session = simulate(args.scene, args.out, frames=args.frames, seed=args.seed, rig=rig, options=options,
                        measured_response=args.measured_response, truth=not args.no_truth, progress=True)

@@ -1,0 +1,349 @@
+"""Space-time super-resolution (paper section 5, over a window of K frames): ``TemporalFuser``.
+
+Each call to :meth:`TemporalFuser.push` takes the spatial reconstruction of the newest frame and returns
+a fused cloud for it:
+
+1. the previous frame's cloud is registered onto this one with non-rigid CPD (``core.cpd``) fitted on a
+   few thousand points; the smooth displacement field moves every stored point of the window into the
+   newest frame (fields compose frame to frame, so one registration per frame);
+2. every stored sample is projected onto this frame's camera grids and gets a robust weight: it must agree
+   (range along the camera ray) with a median-filtered reference of the newest frame within a gate set
+   from the frame's own noise, except where the newest frame has no data (that is how holes fill);
+3. per camera, X, Y, Z and texture are super-resolved on a finer grid (``core.superres``, L1 + bilateral
+   TV) from the newest frame's and the registered frames' samples; the left and right results are merged.
+
+Robustness: a frame is stored only with its self-consistent samples (outliers never enter the window); a
+registration that does not agree with the new frame drops the history; a blank frame is passed through
+and leaves the window alone.  ``push`` never raises on frame content; what happened is in ``last``.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .core.cpd import CPDOptions, CPDResult, DisplacementField, register, voxel_subsample
+from .core.records import DenseMaps, PointCloud
+from .core.rig import Rig
+from .core.superres import SuperResOptions, super_resolve
+from .core.temporal import fit_ray_homography, nanmedian_filter, normal_map, project_rays
+
+CAMERAS = ("left", "right")
+
+
+@dataclass(frozen=True)
+class TemporalOptions:
+    """Parameters of :class:`TemporalFuser` (the window size is the constructor's ``window``).
+
+    registration_points : points of each frame used to fit the CPD motion.
+    min_agreement : share of registered points that must agree with the new frame, else history is dropped.
+    gate_sigmas, min_gate_mm : a sample agrees with the reference when its range differs by less than
+        ``max(min_gate_mm, gate_sigmas * noise)``, noise being the frame's robust (MAD) range noise, mm.
+    median_radius : radius of the reference median filter, camera pixels.
+    texture_eps : noise scale of the texture channels, grey levels.
+    age_decay : weight of a sample per frame of age (1: all frames of the window count alike).
+    cpd, superres : options of the two stages.
+    """
+
+    registration_points: int = 3000
+    min_agreement: float = 0.6
+    gate_sigmas: float = 4.0
+    min_gate_mm: float = 0.25
+    median_radius: int = 2
+    texture_eps: float = 3.0
+    age_decay: float = 1.0
+    cpd: CPDOptions = field(default_factory=lambda: CPDOptions(lam=10.0))
+    superres: SuperResOptions = field(default_factory=SuperResOptions)
+
+    def __post_init__(self) -> None:
+        if self.registration_points < 50:
+            raise ValueError(f"TemporalOptions.registration_points must be >= 50, got {self.registration_points}")
+        if not 0 <= self.min_agreement <= 1:
+            raise ValueError(f"TemporalOptions.min_agreement must be in [0, 1], got {self.min_agreement}")
+        if not self.gate_sigmas > 0 or not self.min_gate_mm > 0:
+            raise ValueError("TemporalOptions.gate_sigmas and min_gate_mm must be > 0")
+        if not 0 < self.age_decay <= 1:
+            raise ValueError(f"TemporalOptions.age_decay must be in (0, 1], got {self.age_decay}")
+
+
+@dataclass
+class FusionReport:
+    """What :meth:`TemporalFuser.push` did with one frame.
+
+    index : frame number.  fused : False when the spatial cloud was passed through.
+    frames_used : frames whose samples entered the result (1 = only the newest).
+    registration : the CPD outcome against the previous frame (None when there was none).
+    agreement : share of registered points agreeing with the new frame.
+    noise_mm : robust range noise of the new frame per camera, mm.
+    maps : {"left", "right"}: the fused DenseMaps on each camera's HR grid (``scale`` times finer).
+    timings_ms : per stage.  warnings : what went wrong, in words.
+    """
+
+    index: int
+    fused: bool = False
+    frames_used: int = 0
+    registration: CPDResult | None = None
+    agreement: float | None = None
+    noise_mm: dict[str, float] = field(default_factory=dict)
+    maps: dict[str, DenseMaps] = field(default_factory=dict)
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+
+
+@dataclass
+class _Stored:
+    """One frame of the window: self-consistent samples per camera, moved into the newest frame."""
+
+    index: int
+    points: dict[str, np.ndarray]     # (N, 3) float32 mm
+    colors: dict[str, np.ndarray]     # (N, 3) float32
+    reg_points: np.ndarray            # (S, 3) float64 mm, in this frame's own coordinates
+
+
+class TemporalFuser:
+    """Streaming space-time fusion over the last ``window`` frames.
+
+    Parameters
+    ----------
+    rig : the calibrated rig (camera centres; the grids themselves are read from the data).
+    window : K >= 1, frames fused per result (the newest and K - 1 before it).
+    options : TemporalOptions.
+    """
+
+    def __init__(self, rig: Rig, window: int = 3, options: TemporalOptions | None = None):
+        if not isinstance(rig, Rig):
+            raise ValueError(f"rig must be a fringescan.core.rig.Rig, got {type(rig).__name__}")
+        if int(window) != window or window < 1:
+            raise ValueError(f"window must be an integer >= 1, got {window}")
+        self.rig = rig
+        self.window = int(window)
+        self.options = options or TemporalOptions()
+        self.centres = {"left": np.zeros(3), "right": rig.right_centre}
+        self._frames: list[_Stored] = []
+        self._grid: dict[str, tuple[tuple[int, int], np.ndarray]] = {}
+        self.last: FusionReport | None = None
+
+    def reset(self) -> None:
+        """Forget the window (e.g. when the subject changes)."""
+        self._frames.clear()
+
+    def __len__(self) -> int:
+        return len(self._frames)
+
+    # ------------------------------------------------------------------------------------------------
+    def push(self, result) -> PointCloud:
+        """Fuse the newest frame's spatial result with the window; returns the fused cloud.
+
+        result : a ``FrameResult`` (``index``, ``cloud``, ``maps`` {"left", "right"} of DenseMaps).
+        Never raises on a blank or bad frame: the spatial cloud is returned and ``self.last`` says why.
+        """
+        index = int(getattr(result, "index", -1))
+        report = FusionReport(index=index)
+        self.last = report
+        spatial = getattr(result, "cloud", None)
+        spatial = spatial if isinstance(spatial, PointCloud) else PointCloud.empty()
+        try:
+            maps = self._usable_maps(result, report)
+        except ValueError as exc:
+            report.warnings.append(f"frame {index}: {exc}; spatial cloud passed through")
+            return spatial
+        if not maps:
+            report.warnings.append(f"frame {index}: no valid dense point; spatial cloud passed through, "
+                                   f"window of {len(self._frames)} kept")
+            return spatial
+        try:
+            return self._fuse(index, maps, report)
+        except (ValueError, np.linalg.LinAlgError) as exc:   # never let one frame stop a live scan
+            report.warnings.append(f"frame {index}: space-time fusion failed ({exc}); spatial cloud passed "
+                                   "through and window reset")
+            report.fused = False
+            self._frames.clear()
+            return spatial
+
+    # ------------------------------------------------------------------------------------------------
+    def _usable_maps(self, result, report: FusionReport) -> dict[str, DenseMaps]:
+        maps = getattr(result, "maps", None)
+        if not isinstance(maps, dict):
+            raise ValueError("result has no maps dict")
+        out = {}
+        for cam in CAMERAS:
+            m = maps.get(cam)
+            if m is None:
+                continue
+            if m.xyz.ndim != 3 or m.xyz.shape[2] != 3 or m.valid.shape != m.xyz.shape[:2] \
+                    or m.texture.shape[:2] != m.valid.shape:
+                raise ValueError(f"maps[{cam!r}] has inconsistent shapes {m.xyz.shape}, {m.texture.shape}, "
+                                 f"{m.valid.shape}")
+            valid = m.valid.astype(bool) & np.all(np.isfinite(m.xyz), axis=2)
+            if valid.sum() >= 16:
+                out[cam] = DenseMaps(m.xyz, m.texture, valid)
+        return out
+
+    def _grid_projection(self, cam: str, m: DenseMaps, report: FusionReport) -> np.ndarray:
+        """H with [u, v, 1] ~ H (X - centre) for this camera's grid; refitted when it stops fitting."""
+        cached = self._grid.get(cam)
+        shape = m.valid.shape
+        if cached is not None and cached[0] == shape:
+            H = cached[1]
+            vs, us = np.nonzero(m.valid)
+            pick = slice(None, None, max(1, len(us) // 2000))
+            uv = project_rays(H, m.xyz[vs[pick], us[pick]], self.centres[cam])
+            err = np.nanmedian(np.linalg.norm(uv - np.stack([us[pick], vs[pick]], 1), axis=1))
+            if err < 0.05:
+                return H
+        H, residual = fit_ray_homography(m.xyz, m.valid, self.centres[cam])
+        if residual > 0.5:
+            report.warnings.append(f"{cam} dense points lie {residual:.2f} px off their pixels' rays")
+        self._grid[cam] = (shape, H)
+        return H
+
+    def _fuse(self, index: int, maps: dict[str, DenseMaps], report: FusionReport) -> PointCloud:
+        opt = self.options
+        t_start = time.perf_counter()
+        tick = t_start
+
+        def lap(name):
+            nonlocal tick
+            now = time.perf_counter()
+            report.timings_ms[name] = report.timings_ms.get(name, 0.0) + 1000 * (now - tick)
+            tick = now
+
+        # --- per camera: crop, reference, noise, self-consistent samples of the newest frame -----------
+        cams = {}
+        for cam, m in maps.items():
+            vs, us = np.nonzero(m.valid)
+            u0, u1 = max(us.min() - 2, 0), min(us.max() + 3, m.valid.shape[1])
+            v0, v1 = max(vs.min() - 2, 0), min(vs.max() + 3, m.valid.shape[0])
+            xyz = m.xyz[v0:v1, u0:u1]
+            valid = m.valid[v0:v1, u0:u1]
+            rng_map = np.where(valid, np.linalg.norm(xyz - self.centres[cam].astype(np.float32), axis=2), np.nan)
+            ref = nanmedian_filter(rng_map, opt.median_radius)
+            res = (rng_map - ref)[valid]
+            res = res[np.isfinite(res)]
+            noise = float(1.4826 * np.median(np.abs(res))) if len(res) else opt.min_gate_mm
+            gate = max(opt.min_gate_mm, opt.gate_sigmas * noise)
+            keep = valid & (np.abs(rng_map - ref) <= gate)    # NaN ref (sparse support) fails: dropped
+            H = self._grid_projection(cam, m, report)
+            cams[cam] = dict(box=(u0, v0, u1 - u0, v1 - v0), ref=ref, gate=gate, keep=keep, H=H,
+                             xyz=xyz, tex=m.texture[v0:v1, u0:u1], valid=valid)
+            report.noise_mm[cam] = noise
+        lap("reference")
+
+        # --- registration points of the newest frame (both cameras), with normals ---------------------
+        pts, nrm = [], []
+        for cam, c in cams.items():
+            n = normal_map(c["xyz"], c["keep"])
+            ok = c["keep"] & np.all(np.isfinite(n), axis=2)
+            pts.append(c["xyz"][ok])
+            nrm.append(n[ok])
+        pts = np.concatenate(pts).astype(np.float64)
+        nrm = np.concatenate(nrm).astype(np.float64)
+        if len(pts) < 50:
+            raise ValueError(f"only {len(pts)} self-consistent points with normals")
+        sel = voxel_subsample(pts, opt.registration_points, seed=index & 0xFFFF)
+        reg_points, reg_normals = pts[sel], nrm[sel]
+        lap("subsample")
+
+        # --- register the previous frame onto this one; move the whole window -------------------------
+        if self._frames:
+            prev = self._frames[-1]
+            try:
+                reg = register(prev.reg_points, reg_points, opt.cpd, target_normals=reg_normals)
+                report.registration = reg
+                agreement = self._agreement(reg.moved, cams)
+            except (ValueError, np.linalg.LinAlgError) as exc:
+                reg, agreement = None, 0.0
+                report.warnings.append(f"registration failed: {exc}")
+            report.agreement = agreement
+            lap("registration")
+            if reg is None or agreement < opt.min_agreement:
+                report.warnings.append(f"frame {index}: registration to frame {prev.index} agrees on "
+                                       f"{agreement:.0%} < {opt.min_agreement:.0%}: history of "
+                                       f"{len(self._frames)} frame(s) dropped")
+                self._frames.clear()
+            else:
+                for f in self._frames:
+                    for cam in f.points:
+                        f.points[cam] = reg.field(f.points[cam])
+                lap("warp")
+
+        # --- per camera: weighted samples, super-resolution ------------------------------------------
+        out_pts, out_col, out_src = [], [], []
+        eps_tex = opt.texture_eps
+        used = 1
+        for cam, c in cams.items():
+            u0, v0, bw, bh = c["box"]
+            vs, us = np.nonzero(c["keep"])
+            uv = [np.stack([us + u0, vs + v0], 1).astype(np.float64)]
+            vals = [np.concatenate([c["xyz"][vs, us], c["tex"][vs, us].astype(np.float32)], 1)]
+            wts = [np.ones(len(us), np.float32)]
+            for age, f in enumerate(reversed(self._frames), start=1):
+                if cam not in f.points or len(f.points[cam]) == 0:
+                    continue
+                p = f.points[cam]
+                puv = project_rays(c["H"], p, self.centres[cam])
+                prng = np.linalg.norm(p - self.centres[cam].astype(np.float32), axis=1)
+                refv = _sample_nearest(c["ref"], puv[:, 0] - u0, puv[:, 1] - v0)
+                w = np.where(np.isfinite(refv), np.abs(prng - refv) <= c["gate"], True)
+                w &= np.all(np.isfinite(puv), axis=1)
+                w = w.astype(np.float32) * opt.age_decay ** age
+                uv.append(puv)
+                vals.append(np.concatenate([p, f.colors[cam]], 1))
+                wts.append(w)
+                used = max(used, age + 1)
+            uv, vals, wts = np.concatenate(uv), np.concatenate(vals), np.concatenate(wts)
+            eps = np.array([report.noise_mm[cam]] * 3 + [eps_tex] * 3, np.float32)
+            eps[:3] = np.maximum(eps[:3], 0.02)
+            sr = super_resolve(uv, vals, wts, c["box"], eps, opt.superres)
+            img = sr.image
+            valid = sr.valid & np.all(np.isfinite(img), axis=0)
+            xyz_hr = np.moveaxis(img[:3], 0, -1)
+            tex_hr = np.clip(np.rint(np.moveaxis(img[3:], 0, -1)), 0, 255)
+            tex_hr = np.where(valid[..., None], tex_hr, 0).astype(np.uint8)
+            xyz_hr = np.where(valid[..., None], xyz_hr, np.nan).astype(np.float32)
+            report.maps[cam] = DenseMaps(xyz=xyz_hr, texture=tex_hr, valid=valid)
+            out_pts.append(xyz_hr[valid])
+            out_col.append(tex_hr[valid])
+            out_src.append(np.full(int(valid.sum()), CAMERAS.index(cam), np.uint8))
+            lap(f"superres_{cam}")
+
+        # --- store the newest frame (its own self-consistent samples) and trim the window ------------
+        self._frames.append(_Stored(
+            index=index,
+            points={cam: c["xyz"][c["keep"]].astype(np.float32) for cam, c in cams.items()},
+            colors={cam: c["tex"][c["keep"]].astype(np.float32) for cam, c in cams.items()},
+            reg_points=reg_points))
+        del self._frames[:-self.window]
+        report.fused = True
+        report.frames_used = used
+        report.timings_ms["total"] = 1000 * (time.perf_counter() - t_start)
+        return PointCloud(np.concatenate(out_pts).astype(np.float32), np.concatenate(out_col),
+                          np.concatenate(out_src))
+
+    def _agreement(self, points: np.ndarray, cams: dict) -> float:
+        """Share of ``points`` that land on a camera's reference and agree with it within its gate."""
+        agree = np.zeros(len(points), bool)
+        seen = np.zeros(len(points), bool)
+        for cam, c in cams.items():
+            u0, v0 = c["box"][:2]
+            uv = project_rays(c["H"], points, self.centres[cam])
+            refv = _sample_nearest(c["ref"], uv[:, 0] - u0, uv[:, 1] - v0)
+            ok = np.isfinite(refv)
+            rng_ = np.linalg.norm(points - self.centres[cam], axis=1)
+            seen |= ok
+            agree |= ok & (np.abs(rng_ - refv) <= 2.0 * c["gate"])
+        if not seen.any():
+            return 0.0
+        return float(agree.sum() / seen.sum())
+
+
+def _sample_nearest(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """img at the nearest pixel of (u, v) (crop coordinates); NaN outside or where img is NaN."""
+    h, w = img.shape
+    iu = np.rint(np.nan_to_num(u, nan=-1)).astype(np.int64)
+    iv = np.rint(np.nan_to_num(v, nan=-1)).astype(np.int64)
+    inside = (iu >= 0) & (iu < w) & (iv >= 0) & (iv < h)
+    out = np.full(len(u), np.nan, np.float32)
+    out[inside] = img[iv[inside], iu[inside]]
+    return out
