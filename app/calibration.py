@@ -25,10 +25,21 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-
-from fringescan.core.calibration import (Board, CalibrationOptions, CalibrationReport, Detection, ResponseFit,
-                                         StereoCalibration, board_motion_px, calibrate_stereo, coverage_map,
-                                         detect_board, measure_response, new_coverage_cells, view_novelty_px)
+from fringescan.core.calibration import (
+    Board,
+    CalibrationOptions,
+    CalibrationReport,
+    Detection,
+    ResponseFit,
+    StereoCalibration,
+    board_motion_px,
+    calibrate_stereo,
+    coverage_map,
+    detect_board,
+    measure_response,
+    new_coverage_cells,
+    view_novelty_px,
+)
 from fringescan.core.rig import Rig
 
 log = logging.getLogger(__name__)
@@ -188,10 +199,10 @@ def response_lines(fit: ResponseFit) -> list[str]:
     with np.errstate(divide="ignore", invalid="ignore"):
         mid = (c > 0.1) & (c < 0.9) & (fit.lut > 0)
         g = np.log(fit.lut[mid]) / np.log(c[mid])
-    out = [f"projector response from {len(fit.levels)} levels; "
-           f"lit pixels {', '.join(f'{k} {v}' for k, v in fit.lit_pixels.items())}",
-           f"equivalent gamma {np.median(g):.3f} (range {g.min():.3f}..{g.max():.3f} over commands 0.1..0.9); "
-           f"cameras disagree by at most {fit.disagreement:.4f}"]
+    out = [(f"projector response from {len(fit.levels)} levels; "
+            f"lit pixels {', '.join(f'{k} {v}' for k, v in fit.lit_pixels.items())}"),
+           (f"equivalent gamma {np.median(g):.3f} (range {g.min():.3f}..{g.max():.3f} over commands 0.1..0.9); "
+            f"cameras disagree by at most {fit.disagreement:.4f}")]
     for cam, frac in fit.saturated_fraction.items():
         if frac > 0.01:
             out.append(f"warning: {100 * frac:.0f}% of the lit pixels saturate in the {cam} camera at level 255 "

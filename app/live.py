@@ -18,7 +18,9 @@ or pickling 6 images (a process pool would pay ~10 MB of pickling per 1600x1200 
 
 Shutdown (``--frames N`` reached, Ctrl-C, or a device fault): stop capturing, projector to white,
 cameras stopped, the queue drained until the deadline and the rest dropped, recorder finished,
-viewer flushed; all within ``capture.shutdown_timeout_s`` (2 s).
+viewer flushed; all within ``capture.shutdown_timeout_s`` (2 s). Two exceptions: a recorded frame is
+never dropped (the recorder may take longer, and says so), and a simulated scan on virtual time that
+reached ``--frames N`` reconstructs all N (its capture was paced by the worker; nobody waits).
 """
 from __future__ import annotations
 
@@ -637,7 +639,14 @@ class Scanner:
                     self.report.error = self.record.describe_error()
             self.report.recorded = self.record.written
             self.counters.recorded = self.record.written
-        self.worker.stop(deadline=deadline - 0.1)
+        finished = not (self.report.interrupted or self.report.error)
+        if finished and not self.queue.drop_oldest:
+            # Paced capture (simulated time): capture ran only as far ahead as the queue allows and
+            # nobody waits in real time; the frames asked for are all reconstructed (Ctrl-C keeps
+            # the 2 s budget).
+            self.worker.stop(deadline=time.monotonic() + 600.0)
+        else:
+            self.worker.stop(deadline=deadline - 0.1)
         self.report.shutdown_s = time.monotonic() - t0
 
 

@@ -14,7 +14,7 @@ import numpy as np
 from .core.axis import ProjectorAxis, estimate_axis, link_fringe_curves
 from .core.dense import DenseOptions, half_period_phase, match_dense, smooth_disparity
 from .core.fringes import Crossings, fringe_maps, find_crossings, sine_lut_from_response
-from .core.fusion import fuse_maps, remove_outliers
+from .core.fusion import fuse_maps, left_right_consistent, remove_outliers
 from .core.localize import region_of_interest
 from .core.matching import MatchOptions, match_crossings
 from .core.records import DenseMaps, PointCloud, StereoFrame
@@ -33,6 +33,7 @@ class ReconstructionOptions:
         pre-compensated), True, or False.
     prior_pass : match coarse rows first, then every row near the disparity they agree on.
     coarse_rows : about how many rows the first matching pass uses.
+    lr_tolerance_px : a dense pixel is kept when the other view's map holds its disparity within this.
     dense : bool, compute the intra-fringe dense maps (else the cloud is the sparse one).
     """
 
@@ -42,6 +43,7 @@ class ReconstructionOptions:
     linearise: str | bool = "auto"
     prior_pass: bool = True
     coarse_rows: int = 160
+    lr_tolerance_px: float = 0.5
     dense: bool = True
     match: MatchOptions = field(default_factory=MatchOptions)
     dense_options: DenseOptions = field(default_factory=DenseOptions)
@@ -237,12 +239,12 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
 
     # --- dense: intra-fringe phase, matched both ways, smoothed, triangulated
     do = o.dense_options
-    ph = {c: half_period_phase(fms[c].sine, cross[c], do) for c in fms}
+    ph = {c: half_period_phase(fms[c].sine, cross[c], do, fms[c].modulation, o.min_modulation) for c in fms}
     clock.lap("dense_phase")
     inv = np.full(len(cross["right"]), -1, np.int64)
     inv[match[ok]] = np.flatnonzero(ok)
-    xr_of_l, w_l = match_dense(ph["left"], cross["right"], ph["right"], match)
-    xl_of_r, w_r = match_dense(ph["right"], cross["left"], ph["left"], inv)
+    xr_of_l, w_l = match_dense(ph["left"], cross["left"], cross["right"], ph["right"], match)
+    xl_of_r, w_r = match_dense(ph["right"], cross["right"], cross["left"], ph["left"], inv)
     clock.lap("dense_match")
     # the dense maps only live inside the matched rows and columns: work on that crop
     y0, y1, x0, x1 = _crop(np.isfinite(xr_of_l) | np.isfinite(xl_of_r), pad=2)
@@ -253,6 +255,11 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     disp_l = smooth_disparity(disp_l, w_l[sl], do.smooth_radius_px, do.edge_px, do.smooth_order)
     disp_r = smooth_disparity(disp_r, w_r[sl], do.smooth_radius_px, do.edge_px, do.smooth_order)
     clock.lap("dense_smooth")
+    # each view must confirm the other's disparity (crop offsets cancel: both share x0)
+    ok_l, ok_r = left_right_consistent(disp_l, disp_r, o.lr_tolerance_px)
+    disp_l[~ok_l] = np.nan
+    disp_r[~ok_r] = np.nan
+    clock.lap("fusion")
     maps, disparity = {}, {}
     for cam, disp in (("left", disp_l), ("right", disp_r)):
         full = np.full((h, w), np.nan)
@@ -274,7 +281,7 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     xs = np.arange(w, dtype=np.float64)[None, :]
     disp_r = disparity["right"]
     disp_l = disparity["left"]
-    cloud = fuse_maps(maps, xs + disp_r)
+    cloud = fuse_maps(maps, disp_l)
     clock.lap("fusion")
     clock.ms["total"] = sum(clock.ms.values())
     return FrameResult(frame.index, cloud, maps, sparse, axis, clock.ms, warnings, rect,

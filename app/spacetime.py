@@ -53,7 +53,7 @@ class TemporalOptions:
     median_radius: int = 2
     texture_eps: float = 3.0
     age_decay: float = 1.0
-    cpd: CPDOptions = field(default_factory=lambda: CPDOptions(lam=10.0))
+    cpd: CPDOptions = field(default_factory=CPDOptions)
     superres: SuperResOptions = field(default_factory=SuperResOptions)
 
     def __post_init__(self) -> None:
@@ -219,9 +219,8 @@ class TemporalFuser:
             valid = m.valid[v0:v1, u0:u1]
             rng_map = np.where(valid, np.linalg.norm(xyz - self.centres[cam].astype(np.float32), axis=2), np.nan)
             ref = nanmedian_filter(rng_map, opt.median_radius)
-            res = (rng_map - ref)[valid]
-            res = res[np.isfinite(res)]
-            noise = float(1.4826 * np.median(np.abs(res))) if len(res) else opt.min_gate_mm
+            noise = _noise_mm(rng_map)
+            noise = opt.min_gate_mm / opt.gate_sigmas if noise is None else noise
             gate = max(opt.min_gate_mm, opt.gate_sigmas * noise)
             keep = valid & (np.abs(rng_map - ref) <= gate)    # NaN ref (sparse support) fails: dropped
             H = self._grid_projection(cam, m, report)
@@ -284,8 +283,8 @@ class TemporalFuser:
                 p = f.points[cam]
                 puv = project_rays(c["H"], p, self.centres[cam])
                 prng = np.linalg.norm(p - self.centres[cam].astype(np.float32), axis=1)
-                refv = _sample_nearest(c["ref"], puv[:, 0] - u0, puv[:, 1] - v0)
-                w = np.where(np.isfinite(refv), np.abs(prng - refv) <= c["gate"], True)
+                refv, slope = _sample_reference(c["ref"], puv[:, 0] - u0, puv[:, 1] - v0)
+                w = np.where(np.isfinite(refv), np.abs(prng - refv) <= c["gate"] + 0.25 * slope, True)
                 w &= np.all(np.isfinite(puv), axis=1)
                 w = w.astype(np.float32) * opt.age_decay ** age
                 uv.append(puv)
@@ -314,7 +313,8 @@ class TemporalFuser:
             points={cam: c["xyz"][c["keep"]].astype(np.float32) for cam, c in cams.items()},
             colors={cam: c["tex"][c["keep"]].astype(np.float32) for cam, c in cams.items()},
             reg_points=reg_points))
-        del self._frames[:-self.window]
+        keep_frames = self.window - 1          # the next frame fuses with at most K - 1 earlier ones
+        del self._frames[:len(self._frames) - keep_frames]
         report.fused = True
         report.frames_used = used
         report.timings_ms["total"] = 1000 * (time.perf_counter() - t_start)
@@ -328,22 +328,45 @@ class TemporalFuser:
         for cam, c in cams.items():
             u0, v0 = c["box"][:2]
             uv = project_rays(c["H"], points, self.centres[cam])
-            refv = _sample_nearest(c["ref"], uv[:, 0] - u0, uv[:, 1] - v0)
+            refv, slope = _sample_reference(c["ref"], uv[:, 0] - u0, uv[:, 1] - v0)
             ok = np.isfinite(refv)
             rng_ = np.linalg.norm(points - self.centres[cam], axis=1)
             seen |= ok
-            agree |= ok & (np.abs(rng_ - refv) <= 2.0 * c["gate"])
+            agree |= ok & (np.abs(rng_ - refv) <= 2.0 * c["gate"] + 0.5 * slope)
         if not seen.any():
             return 0.0
         return float(agree.sum() / seen.sum())
 
 
-def _sample_nearest(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """img at the nearest pixel of (u, v) (crop coordinates); NaN outside or where img is NaN."""
+def _noise_mm(rng_map: np.ndarray) -> float | None:
+    """Robust noise of a range map (mm) from second differences along rows and columns (MAD / sqrt 6),
+    which a smooth surface leaves near zero; None when too few pixels have both neighbours."""
+    ests = []
+    for d2 in (rng_map[:, :-2] - 2 * rng_map[:, 1:-1] + rng_map[:, 2:],
+               rng_map[:-2] - 2 * rng_map[1:-1] + rng_map[2:]):
+        d2 = d2[np.isfinite(d2)]
+        if len(d2) >= 16:
+            ests.append(1.4826 * float(np.median(np.abs(d2))) / np.sqrt(6.0))
+    return min(ests) if ests else None
+
+
+def _sample_reference(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bilinear ``img`` at (u, v) (crop pixel coordinates), nearest pixel where a corner is NaN, NaN
+    outside; and the largest step between the four corners (how much a sub-pixel error can change it)."""
     h, w = img.shape
-    iu = np.rint(np.nan_to_num(u, nan=-1)).astype(np.int64)
-    iv = np.rint(np.nan_to_num(v, nan=-1)).astype(np.int64)
-    inside = (iu >= 0) & (iu < w) & (iv >= 0) & (iv < h)
-    out = np.full(len(u), np.nan, np.float32)
-    out[inside] = img[iv[inside], iu[inside]]
-    return out
+    ok = np.isfinite(u) & np.isfinite(v) & (u > -0.5) & (u < w - 0.5) & (v > -0.5) & (v < h - 0.5)
+    uu = np.clip(np.where(ok, u, 0), 0, w - 1.000001)
+    vv = np.clip(np.where(ok, v, 0), 0, h - 1.000001)
+    j0 = np.minimum(np.floor(uu).astype(np.int64), w - 2) if w > 1 else np.zeros(len(u), np.int64)
+    i0 = np.minimum(np.floor(vv).astype(np.int64), h - 2) if h > 1 else np.zeros(len(u), np.int64)
+    j1, i1 = np.minimum(j0 + 1, w - 1), np.minimum(i0 + 1, h - 1)
+    fu, fv = uu - j0, vv - i0
+    c00, c01, c10, c11 = img[i0, j0], img[i0, j1], img[i1, j0], img[i1, j1]
+    bil = (1 - fv) * ((1 - fu) * c00 + fu * c01) + fv * ((1 - fu) * c10 + fu * c11)
+    corners = np.stack([c00, c01, c10, c11])
+    with np.errstate(invalid="ignore"):
+        slope = np.nan_to_num(np.nanmax(corners, 0) - np.nanmin(corners, 0)) if len(u) else np.zeros(0)
+    near = img[np.rint(vv).astype(np.int64), np.rint(uu).astype(np.int64)]
+    out = np.where(np.isfinite(bil), bil, near).astype(np.float32)
+    out[~ok] = np.nan
+    return out, slope.astype(np.float32)

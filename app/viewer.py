@@ -3,7 +3,9 @@
 Entity layout (world frame = left camera frame, mm, ``rr.ViewCoordinates.RDF``)::
 
     world                    static: view coordinates RDF
-    world/cloud              per frame: the fused point cloud (Points3D)
+    world/cloud              per frame: the frame's dense cloud (Points3D)
+    world/sparse             per frame: the sparse model (hidden in the default 3D view)
+    world/fused              per frame, with --spacetime: the space-time fused cloud
     world/left, world/right  static: camera pose (Transform3D) and intrinsics (Pinhole)
     world/left/image         per frame: that camera's white image (texture)
     timings/<stage>          per frame: stage durations, ms (Scalars)
@@ -55,14 +57,23 @@ def has_display() -> bool:
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
-def blueprint():
-    """3D view beside both camera images; stage timings and drop counters below."""
+def blueprint(subject_mm: tuple[float, float, float] = (90.0, 0.0, 700.0)):
+    """3D view beside both camera images; stage timings and drop counters below.
+
+    The 3D eye starts behind and above the rig looking at ``subject_mm`` (world frame, mm): a face
+    700 mm ahead is a small thing in a view fitted to the cameras and the subject together.
+    """
     import rerun.blueprint as rrb
 
+    x, y, z = subject_mm
+    eye = rrb.EyeControls3D(position=[x - 120.0, y - 160.0, z - 520.0], look_target=[x, y, z],
+                            eye_up=[0.0, -1.0, 0.0])
     return rrb.Blueprint(
         rrb.Vertical(
             rrb.Horizontal(
-                rrb.Spatial3DView(name="3D", origin="world", contents=["world/**"]),
+                rrb.Spatial3DView(name="3D", origin="world", eye_controls=eye,
+                                  # the sparse model is logged but hidden: it would cover the dense cloud
+                                  contents=["+ world/**", "- world/sparse"]),
                 rrb.Vertical(
                     rrb.Spatial2DView(name="left camera", origin="world/left"),
                     rrb.Spatial2DView(name="right camera", origin="world/right"),

@@ -34,7 +34,6 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
-
 from fringescan.core.rig import CameraModel, Rig
 
 ARUCO_DICTIONARIES = tuple(n for n in dir(cv2.aruco) if n.startswith("DICT_"))
@@ -118,7 +117,7 @@ class CharucoSpec:
         if dict_size is not None and n_markers > dict_size:
             raise ValueError(f"charuco: {n_markers} markers do not fit in {self.dictionary} ({dict_size} markers)")
 
-    def cv_board(self) -> "cv2.aruco.CharucoBoard":
+    def cv_board(self) -> cv2.aruco.CharucoBoard:
         d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
         board = cv2.aruco.CharucoBoard((self.squares_x, self.squares_y), float(self.square_mm),
                                        float(self.marker_mm), d)
@@ -135,8 +134,8 @@ class CharucoSpec:
 
     def image(self, px_per_mm: float) -> np.ndarray:
         """(H, W) uint8 image of the whole board, ``px_per_mm`` pixels per mm, origin top-left."""
-        w = int(round(self.squares_x * self.square_mm * px_per_mm))
-        h = int(round(self.squares_y * self.square_mm * px_per_mm))
+        w = round(self.squares_x * self.square_mm * px_per_mm)
+        h = round(self.squares_y * self.square_mm * px_per_mm)
         return self.cv_board().generateImage((w, h), marginSize=0, borderBits=1)
 
 
@@ -237,7 +236,7 @@ def detect_board(image: np.ndarray, board: Board) -> Detection | None:
             corners = cv2.cornerSubPix(gray, corners.reshape(-1, 1, 2), (half, half), (-1, -1),
                                        (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-5)).reshape(-1, 2)
         return Detection(corners, ids, board.object_points()[ids], size)
-    raise ValueError(f"board must be a Checkerboard or CharucoSpec, got {type(board).__name__}")
+    raise TypeError(f"board must be a Checkerboard or CharucoSpec, got {type(board).__name__}")
 
 
 def canonical_corner_grid(gray: np.ndarray, grid: np.ndarray) -> np.ndarray | None:
@@ -391,7 +390,7 @@ class CalibrationReport:
         """The report as text lines for a terminal."""
         out = [f"{'view':<14}{'corners L/R':>12}{'rms L':>8}{'rms R':>8}{'stereo':>8}{'epi':>8}  status"]
         for v in self.views:
-            f = lambda x: f"{x:8.3f}" if np.isfinite(x) else f"{'-':>8}"  # noqa: E731
+            f = lambda x: f"{x:8.3f}" if np.isfinite(x) else f"{'-':>8}"
             status = "used" if v.used else f"rejected: {v.reason}"
             out.append(f"{v.name:<14}{v.corners_left:>6}/{v.corners_right:<5}{f(v.rms_left_px)}"
                        f"{f(v.rms_right_px)}{f(v.rms_stereo_px)}{f(v.epipolar_rms_px)}  {status}")
@@ -433,9 +432,7 @@ def _calibrate_one(dets: list[Detection], image_size: tuple[int, int], options: 
     img = [d.corners.reshape(-1, 1, 2) for d in dets]
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
     flags = _dist_flags(options)
-    if all(np.all(d.object_points[:, 2] == 0) for d in dets):
-        pass  # planar board: OpenCV initialises K from homographies
-    rms, K, dist, rvecs, tvecs, _, _, per_view = cv2.calibrateCameraExtended(
+    rms, K, dist, _, _, _, _, per_view = cv2.calibrateCameraExtended(
         obj, img, image_size, None, None, flags=flags, criteria=crit)
     return float(rms), K, dist.reshape(-1), per_view.reshape(-1)
 
@@ -454,9 +451,9 @@ def calibrate_camera(detections: Sequence[Detection], image_size: tuple[int, int
     rejected: dict[int, str] = {}
     for round_ in range(10):
         if len(active) < max(3, options.min_views):
-            raise ValueError(f"{camera} camera: only {len(active)} usable board views "
-                             f"(need at least {max(3, options.min_views)})")
-        rms, K, dist, per_view = _calibrate_one([detections[i] for i in active], image_size, options)
+            raise ValueError(_too_few(f"board views for the {camera} camera", len(active),
+                                      max(3, options.min_views), names, rejected))
+        _, K, dist, per_view = _calibrate_one([detections[i] for i in active], image_size, options)
         bad = _outliers(per_view, options)
         if not bad.any() or round_ == 9:
             break
@@ -469,7 +466,7 @@ def calibrate_camera(detections: Sequence[Detection], image_size: tuple[int, int
 
 
 def _common(a: Detection, b: Detection) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    ids, ia, ib = np.intersect1d(a.ids, b.ids, return_indices=True)
+    _, ia, ib = np.intersect1d(a.ids, b.ids, return_indices=True)
     return a.object_points[ia], a.corners[ia], b.corners[ib]
 
 

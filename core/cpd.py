@@ -42,14 +42,14 @@ class CPDOptions:
     """
 
     beta_mm: float = 30.0
-    lam: float = 1.0
+    lam: float = 20.0
     outlier_weight: float = 0.1
-    rigid_iterations: int = 30
-    nonrigid_iterations: int = 40
-    tol_mm: float = 2e-3
-    neighbours: int = 12
-    landmarks: int = 150
-    max_motion_mm: float = 15.0
+    rigid_iterations: int = 25
+    nonrigid_iterations: int = 30
+    tol_mm: float = 3e-3
+    neighbours: int = 10
+    landmarks: int = 100
+    max_motion_mm: float = 8.0
     min_sigma_mm: float = 0.05
     tangential_weight: float = 0.05
     workers: int = -1
@@ -301,9 +301,10 @@ def register(source: np.ndarray, target: np.ndarray, options: CPDOptions | None 
         T_new = Y @ R.T + t
         step = float(np.max(np.abs(T_new - T)))
         T = T_new
-        sigma2 = max(_sigma2(estep, Pt1, P1, PX, T), floor2)
+        old2, sigma2 = sigma2, max(_sigma2(estep, Pt1, P1, PX, T), floor2)
         iterations += 1
-        if step < options.tol_mm:
+        # with a wide mixture the first steps are small: stop only once sigma has settled too
+        if step < options.tol_mm and abs(old2 - sigma2) < 0.01 * old2:
             break
 
     # Non-rigid stage around the rigid pose: T = Y0 + C a, C = G(Y0, landmarks).
@@ -324,15 +325,11 @@ def register(source: np.ndarray, target: np.ndarray, options: CPDOptions | None 
         if A is None:
             target_m = PX
         else:
-            # point-to-plane target of each centroid: minimiser of (T - xbar)^T A_m (T - xbar) reached
-            # through the isotropic system below (one L x L solve instead of a 3L x 3L one); at the fixed
-            # point T_m only moves along A_m's strong (normal) direction unless the prior pulls it.
-            Ainv_b = np.linalg.solve(A + 1e-9 * np.eye(3)[None], b[..., None])[..., 0]
-            Pm = np.maximum(P1, 1e-12)[:, None]
-            d = Ainv_b - T
-            # A_m / P1_m ~ n n^T + mu I: the step the plane asks for, applied to the current T
-            target_m = P1[:, None] * T + np.einsum("mij,mj->mi", A, d) / (1.0 + options.tangential_weight) \
-                * (P1[:, None] / Pm)
+            # point-to-plane: each centroid is asked to move by (A_m / P1_m)(xbar_m - T_m), xbar = A^-1 b,
+            # i.e. fully along its data's normals and by mu / (1 + mu) in their plane; the isotropic
+            # L x L system below then finds the coherent field closest to those moves (instead of a
+            # 3L x 3L solve per iteration).
+            target_m = P1[:, None] * T + (b - np.einsum("mij,mj->mi", A, T)) / (1.0 + options.tangential_weight)
         lhs = (Cm * P1[:, None]).T @ Cm + options.lam * sigma2 * Gll
         rhs = Cm.T @ (target_m - P1[:, None] * Y0)
         try:
@@ -342,9 +339,9 @@ def register(source: np.ndarray, target: np.ndarray, options: CPDOptions | None 
         T_new = Y0 + Cm @ coeffs
         step = float(np.max(np.abs(T_new - T)))
         T = T_new
-        sigma2 = max(_sigma2(estep, Pt1, P1, PX, T), floor2)
+        old2, sigma2 = sigma2, max(_sigma2(estep, Pt1, P1, PX, T), floor2)
         iterations += 1
-        if step < options.tol_mm:
+        if step < options.tol_mm and abs(old2 - sigma2) < 0.01 * old2:
             break
 
     field = DisplacementField(R, t, centres, coeffs, options.beta_mm)

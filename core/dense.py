@@ -57,13 +57,17 @@ class HalfPeriodPhase:
     """Unfolded phase of one view.
 
     psi : (H, W) float32 in [0, pi], phase inside the half-period (0 at its first crossing), NaN outside.
-    segment : (H, W) int64, index of the crossing opening the pixel's half-period, -1 outside.
+    segment : (H, W) int64, index of the crossing the pixel's half-period is tied to, -1 outside:
+        the crossing opening it (side 0 or +1) or the one closing it (side -1).
     weight : (H, W) float32 in (0, 1], confidence of psi (about 1 / its variance, relative).
+    side : (H, W) int8: 0 a closed half-period (both crossings), +1 the open flank after the last
+        crossing of a run, -1 the open flank before its first crossing.
     """
 
     psi: np.ndarray
     segment: np.ndarray
     weight: np.ndarray
+    side: np.ndarray | None = None
 
 
 @numba.njit(cache=True)
@@ -93,7 +97,7 @@ def _pava(v, w):
 
 
 @numba.njit(cache=True)
-def _phase_kernel(sine, x, pol, rs, peak, gap_factor, min_w, psi, seg, wgt):
+def _phase_kernel(sine, mod, x, pol, rs, peak, gap_factor, min_w, min_mod, psi, seg, wgt, side):
     h, w = sine.shape
     gaps = np.empty(w, np.float64)
     for y in range(h):
@@ -105,6 +109,7 @@ def _phase_kernel(sine, x, pol, rs, peak, gap_factor, min_w, psi, seg, wgt):
             gaps[ng] = x[a + 1] - x[a]
             ng += 1
         med = np.median(gaps[:ng])
+        closed = np.zeros(a1 - a0, np.bool_)  # closed[k]: a half-period starts at crossing a0 + k
         for a in range(a0, a1 - 1):
             xa = x[a]
             xb = x[a + 1]
@@ -121,19 +126,15 @@ def _phase_kernel(sine, x, pol, rs, peak, gap_factor, min_w, psi, seg, wgt):
             s = np.empty(n)
             for i in range(n):
                 s[i] = min(max(lobe * sine[y, p0 + i], 0.0), 1.0)
-            # the peak: the pixel of highest |sin|, split in the middle if the top is flat
+            # the peak: the pixel of highest |sin|
             imax = 0
             for i in range(1, n):
                 if s[i] > s[imax]:
                     imax = i
-            jmax = imax
-            while jmax + 1 < n and s[jmax + 1] >= s[imax] - 1e-6:
-                jmax += 1
-            split = 0.5 * (imax + jmax)
             # blur (defocus, pixel integration) shrinks the fringe's amplitude but not Ia: rescale so
             # the half-period peaks at 1, the top taken from a parabola through the 3 highest samples
             top = s[imax]
-            if 0 < imax < n - 1 and jmax == imax:
+            if 0 < imax < n - 1:
                 c2 = s[imax - 1] - 2.0 * s[imax] + s[imax + 1]
                 if c2 < 0:
                     dv = 0.5 * (s[imax - 1] - s[imax + 1]) / c2
@@ -142,6 +143,15 @@ def _phase_kernel(sine, x, pol, rs, peak, gap_factor, min_w, psi, seg, wgt):
             if top > 0.2:
                 for i in range(n):
                     s[i] = min(s[i] / top, 1.0)
+            # rising and falling flanks split in the middle of the peak zone, which noise moves far
+            # less than it moves the single highest sample of a wide, flat top
+            i1 = imax
+            while i1 > 0 and s[i1 - 1] >= peak:
+                i1 -= 1
+            i2 = imax
+            while i2 < n - 1 and s[i2 + 1] >= peak:
+                i2 += 1
+            split = 0.5 * (i1 + i2)
             v = np.empty(n)
             wt = np.empty(n)
             reliable = np.zeros(n, np.bool_)
@@ -173,14 +183,51 @@ def _phase_kernel(sine, x, pol, rs, peak, gap_factor, min_w, psi, seg, wgt):
                     wt[q] = max(min_w, 1.0 - peak * peak)
                 i = j
             _pava(v, wt)
+            closed[a - a0] = True
             for i in range(n):
                 psi[y, p0 + i] = min(max(v[i], 0.0), np.pi)
                 seg[y, p0 + i] = a
                 wgt[y, p0 + i] = wt[i]
+                side[y, p0 + i] = 0
+        # open half-periods where a run of fringes ends (object border, shadow, occlusion): only the
+        # flank next to the last crossing is known, up to the peak zone; one more quarter fringe
+        for a in range(a0, a1):
+            k = a - a0
+            after_ok = not closed[k]
+            before_ok = k == 0 or not closed[k - 1]
+            if after_ok:
+                lobe = 1.0 if pol[a] > 0 else -1.0
+                last = 0.0
+                q = int(np.ceil(x[a]))
+                while 0 <= q < w and q - x[a] <= 0.75 * med and seg[y, q] < 0 and mod[y, q] >= min_mod:
+                    sv = min(max(lobe * sine[y, q], 0.0), 1.0)
+                    if sv >= peak or sv < last - 0.05:
+                        break
+                    last = max(last, sv)
+                    psi[y, q] = np.arcsin(last)
+                    seg[y, q] = a
+                    wgt[y, q] = max(1.0 - last * last, min_w)
+                    side[y, q] = 1
+                    q += 1
+            if before_ok:
+                lobe = -1.0 if pol[a] > 0 else 1.0
+                last = 0.0
+                q = int(np.floor(x[a]))
+                while 0 <= q < w and x[a] - q <= 0.75 * med and seg[y, q] < 0 and mod[y, q] >= min_mod:
+                    sv = min(max(lobe * sine[y, q], 0.0), 1.0)
+                    if sv >= peak or sv < last - 0.05:
+                        break
+                    last = max(last, sv)
+                    psi[y, q] = np.pi - np.arcsin(last)
+                    seg[y, q] = a
+                    wgt[y, q] = max(1.0 - last * last, min_w)
+                    side[y, q] = -1
+                    q -= 1
     return psi
 
 
-def half_period_phase(sine: np.ndarray, crossings: Crossings, options: DenseOptions | None = None) -> HalfPeriodPhase:
+def half_period_phase(sine: np.ndarray, crossings: Crossings, options: DenseOptions | None = None,
+                      modulation: np.ndarray | None = None, min_modulation: float = 4.0) -> HalfPeriodPhase:
     """Unfold ``sin(phi)`` to a monotonic phase in [0, pi] inside every half-period of a view.
 
     sine : (H, W) float32, ``sin(phi)`` (see :func:`fringescan.core.fringes.fringe_maps`).
@@ -194,15 +241,64 @@ def half_period_phase(sine: np.ndarray, crossings: Crossings, options: DenseOpti
     psi = np.full((h, w), np.nan, np.float32)
     seg = np.full((h, w), -1, np.int64)
     wgt = np.zeros((h, w), np.float32)
-    _phase_kernel(sine.astype(np.float32, copy=False), crossings.x, crossings.polarity, crossings.row_start,
-                  float(o.peak_sine), float(o.max_gap_factor), float(o.min_weight), psi, seg, wgt)
-    return HalfPeriodPhase(psi=psi, segment=seg, weight=wgt)
+    side = np.zeros((h, w), np.int8)
+    mod = (np.full((h, w), np.inf, np.float32) if modulation is None else np.asarray(modulation, np.float32))
+    _phase_kernel(sine.astype(np.float32, copy=False), mod, crossings.x, crossings.polarity, crossings.row_start,
+                  float(o.peak_sine), float(o.max_gap_factor), float(o.min_weight), float(min_modulation),
+                  psi, seg, wgt, side)
+    return HalfPeriodPhase(psi=psi, segment=seg, weight=wgt, side=side)
 
 
 @numba.njit(cache=True)
-def _match_kernel(psi_a, seg_a, xb_cross, rs_b, psi_b, match, out_x):
-    h, w = psi_a.shape
+def _collect(y, j, start, xb, rs_b, psi_b, seg_b, side_b, sx, sv):
+    # samples (column, phase) of view b's half-period tied to crossing j: opening it (start) or
+    # closing it (not start), anchors included, in increasing column order
     wb = psi_b.shape[1]
+    k = 0
+    if start:
+        sx[k] = xb[j]
+        sv[k] = 0.0
+        k += 1
+        q = int(np.ceil(xb[j]))
+        closed = False
+        while q < wb and seg_b[y, q] == j and side_b[y, q] >= 0 and k < sx.size - 1:
+            sx[k] = q
+            sv[k] = psi_b[y, q]
+            closed = side_b[y, q] == 0
+            k += 1
+            q += 1
+        if closed and j + 1 < rs_b[y + 1]:
+            sx[k] = xb[j + 1]
+            sv[k] = np.pi
+            k += 1
+    else:
+        q = int(np.floor(xb[j]))
+        lo = q
+        # closed half-period ending at j (opened by j - 1), or the open flank before j
+        while lo >= 0 and ((seg_b[y, lo] == j and side_b[y, lo] == -1) or
+                           (j - 1 >= rs_b[y] and seg_b[y, lo] == j - 1 and side_b[y, lo] == 0)):
+            lo -= 1
+        if j - 1 >= rs_b[y] and lo + 1 <= q and seg_b[y, lo + 1] == j - 1:
+            sx[k] = xb[j - 1]
+            sv[k] = 0.0
+            k += 1
+        for qq in range(lo + 1, q + 1):
+            if k >= sx.size - 1:
+                break
+            sx[k] = qq
+            sv[k] = psi_b[y, qq]
+            k += 1
+        sx[k] = xb[j]
+        sv[k] = np.pi
+        k += 1
+    return k
+
+
+@numba.njit(cache=True)
+def _match_kernel(psi_a, seg_a, side_a, rs_a, xb_cross, rs_b, psi_b, seg_b, side_b, match, out_x):
+    h, w = psi_a.shape
+    sx = np.empty(4 * w + 8)
+    sv = np.empty(4 * w + 8)
     for y in range(h):
         x = 0
         while x < w:
@@ -210,66 +306,54 @@ def _match_kernel(psi_a, seg_a, xb_cross, rs_b, psi_b, match, out_x):
             if a < 0:
                 x += 1
                 continue
+            sd = side_a[y, x]
+            # which crossing of view b the half-period hangs on, and from which end
+            k = 0
             j = match[a]
-            j1 = match[a + 1] if a + 1 < match.size else -1
-            # both ends matched to successive crossings of the other view's same row
-            if j < 0 or j1 != j + 1 or j1 >= rs_b[y + 1] or j < rs_b[y]:
-                x += 1
-                continue
-            xb0 = xb_cross[j]
-            xb1 = xb_cross[j1]
-            q0 = int(np.ceil(xb0))
-            q1 = min(int(np.floor(xb1)), wb - 1)
-            # samples of the other view's monotone phase: crossing, pixels, crossing
-            ns = max(q1 - q0 + 1, 0) + 2
-            sx = np.empty(ns)
-            sv = np.empty(ns)
-            sx[0] = xb0
-            sv[0] = 0.0
-            k = 1
-            for q in range(q0, q1 + 1):
-                v = psi_b[y, q]
-                if v == v:  # not NaN
-                    sx[k] = q
-                    sv[k] = psi_b[y, q]
-                    k += 1
-            sx[k] = xb1
-            sv[k] = np.pi
-            k += 1
-            while x < w and seg_a[y, x] == a:
+            if sd == 0:
+                j1 = match[a + 1] if a + 1 < rs_a[y + 1] else -1
+                if j >= 0 and j1 >= 0 and j1 != j + 1:
+                    k = 0  # the two ends disagree: leave the half-period out
+                elif j >= 0 and rs_b[y] <= j < rs_b[y + 1]:
+                    k = _collect(y, j, True, xb_cross, rs_b, psi_b, seg_b, side_b, sx, sv)
+                elif j1 >= 0 and rs_b[y] <= j1 < rs_b[y + 1]:
+                    k = _collect(y, j1, False, xb_cross, rs_b, psi_b, seg_b, side_b, sx, sv)
+            elif j >= 0 and rs_b[y] <= j < rs_b[y + 1]:
+                k = _collect(y, j, sd > 0, xb_cross, rs_b, psi_b, seg_b, side_b, sx, sv)
+            lo_v = sv[0] if k > 0 else 0.0
+            hi_v = sv[k - 1] if k > 0 else 0.0
+            while x < w and seg_a[y, x] == a and side_a[y, x] == sd:
                 t = psi_a[y, x]
-                # first sample at or above t (samples are non-decreasing)
-                lo = 0
-                while lo < k - 1 and sv[lo + 1] < t:
-                    lo += 1
-                hi = lo + 1
-                if hi >= k:
-                    hi = k - 1
-                if sv[hi] > sv[lo]:
-                    f = (t - sv[lo]) / (sv[hi] - sv[lo])
-                    f = min(max(f, 0.0), 1.0)
-                    xr = sx[lo] + f * (sx[hi] - sx[lo])
-                else:
-                    xr = 0.5 * (sx[lo] + sx[hi])
-                out_x[y, x] = xr
+                if k >= 2 and lo_v - 1e-3 <= t <= hi_v + 1e-3:
+                    lo = 0
+                    while lo < k - 2 and sv[lo + 1] < t:
+                        lo += 1
+                    hi = lo + 1
+                    if sv[hi] > sv[lo]:
+                        f = min(max((t - sv[lo]) / (sv[hi] - sv[lo]), 0.0), 1.0)
+                        out_x[y, x] = sx[lo] + f * (sx[hi] - sx[lo])
+                    else:
+                        out_x[y, x] = 0.5 * (sx[lo] + sx[hi])
                 x += 1
     return out_x
 
 
-def match_dense(phase_a: HalfPeriodPhase, crossings_b: Crossings, phase_b: HalfPeriodPhase,
-                match_ab: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def match_dense(phase_a: HalfPeriodPhase, crossings_a: Crossings, crossings_b: Crossings,
+                phase_b: HalfPeriodPhase, match_ab: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """For every pixel of view a, the sub-pixel column in view b where the phase is the same.
 
     phase_a, phase_b : unfolded phases of the two views (same rectified rows).
-    crossings_b : view b's change-overs.  match_ab : (N_a,) int64 partner in b of each crossing of a.
+    crossings_a, crossings_b : the views' change-overs.  match_ab : (N_a,) int64 partner in b of each crossing of a.
     Returns (x_b, weight): (H, W) float64 column in b (NaN where unmatched) and (H, W) float32
     confidence combining both views' phase conditioning.
     """
     h, w = phase_a.psi.shape
     out_x = np.full((h, w), np.nan)
     out_w = np.zeros((h, w), np.float32)
-    _match_kernel(phase_a.psi, phase_a.segment, crossings_b.x, crossings_b.row_start,
-                  phase_b.psi, match_ab, out_x)
+    side_a = phase_a.side if phase_a.side is not None else np.zeros(phase_a.psi.shape, np.int8)
+    side_b = phase_b.side if phase_b.side is not None else np.zeros(phase_b.psi.shape, np.int8)
+    _match_kernel(phase_a.psi, phase_a.segment, side_a, crossings_a.row_start, crossings_b.x,
+                  crossings_b.row_start, phase_b.psi, phase_b.segment, side_b, match_ab, out_x)
     # partner confidence sampled at the matched column (nearest pixel)
     ok = np.isfinite(out_x)
     ys, xs = np.nonzero(ok)
@@ -408,10 +492,12 @@ def smooth_disparity(disparity: np.ndarray, weight: np.ndarray, radius_px: tuple
     _solve_kernel(np.stack([M[ab] for ab in need]), idx, np.stack(Rv), valid, d, out)
     # where the window straddles a depth edge the fit drifts from the data: refit those pixels with
     # the edge-aware kernel, which drops neighbours of another surface
+    near_jump = cv2.dilate(jump.astype(np.uint8), np.ones((2 * ry + 1, 2 * rx + 1), np.uint8)).astype(bool)
     with np.errstate(invalid="ignore"):
-        todo = valid & ((np.abs(out - d) > 0.5 * edge_px) | ~np.isfinite(out))
+        todo = valid & (near_jump | (np.abs(out - d) > 0.5 * edge_px) | ~np.isfinite(out))
     if todo.any():
-        _smooth_kernel(d, np.asarray(weight, np.float64), todo, ry, rx, float(edge_px), int(order), out)
+        # a plane there: on a window cut by the edge a quadric extrapolates and amplifies noise
+        _smooth_kernel(d, np.asarray(weight, np.float64), todo, ry, rx, float(edge_px), 1, out)
     return out
 
 

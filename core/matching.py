@@ -32,7 +32,7 @@ class MatchOptions:
 
     occlusion_cost: float = 1.0
     texture_scale: float = 0.06
-    width_scale: float = 0.35
+    width_scale: float = 0.7
     prior_scale: float = 0.5
     disparity_range_px: tuple[float, float] = (-1e9, 1e9)
 

@@ -29,10 +29,11 @@ class SuperResOptions:
 
     scale : HR pixels per camera pixel along each axis (> 0; 1 keeps the camera's grid).
     iterations : gradient-descent iterations.
-    lam : weight of the bilateral-TV prior relative to one sample.
+    lam : weight of the bilateral-TV prior relative to the data of one frame (per camera pixel).
     alpha : BTV decay per pixel of shift, in (0, 1).
     radius : BTV window radius P (shifts -P..P in each axis).
     support : minimum normalised sample density (fraction of one full frame) for an HR pixel to be solved.
+    trend_px : width (camera pixels) of the low-pass trend the prior leaves alone (0: Farsiu's plain BTV).
     """
 
     scale: float = 2.0
@@ -41,6 +42,7 @@ class SuperResOptions:
     alpha: float = 0.7
     radius: int = 1
     support: float = 0.3
+    trend_px: float = 2.0
 
     def __post_init__(self) -> None:
         if not self.scale > 0:
@@ -152,6 +154,17 @@ def _bilinear_scatter(shape, i0, j0, fi, fj, values):
     return out if values.ndim == 2 else out[0]
 
 
+def _masked_blur(x: np.ndarray, mask: np.ndarray, sigma: float) -> np.ndarray:
+    """Gaussian low-pass of each channel of x over the mask only (normalised convolution)."""
+    k = int(2 * np.ceil(3 * sigma) + 1)
+    m = mask.astype(np.float32)
+    dm = cv2.GaussianBlur(m, (k, k), sigma)
+    out = np.empty_like(x)
+    for c in range(x.shape[0]):
+        out[c] = cv2.GaussianBlur(np.where(mask, x[c], 0).astype(np.float32), (k, k), sigma) / np.maximum(dm, 1e-6)
+    return out
+
+
 def super_resolve(uv: np.ndarray, values: np.ndarray, weights: np.ndarray, box: tuple[int, int, int, int],
                   eps: np.ndarray, options: SuperResOptions | None = None) -> SuperResResult:
     """Fuse scattered samples of C channels into one HR image over a camera-grid box.
@@ -232,16 +245,20 @@ def super_resolve(uv: np.ndarray, values: np.ndarray, weights: np.ndarray, box: 
     shifts = np.asarray(shifts, np.int64)
     coef = np.asarray(coef, np.float32)
     diag_btv = np.zeros((H, W), np.float32)
-    lam = np.float32(options.lam)
+    lam = np.float32(options.lam * one_frame)     # relative to one frame's samples per HR pixel
     _btv_diag(mask, shifts, coef, lam, diag_btv)
     # Jacobi step: 1 / (Gershgorin bound of the Hessian), per pixel and channel
     inv_diag = 1.0 / np.maximum(den + diag_btv, 1e-6)
+    # the prior acts on the detail above a low-pass trend of the start: on the steep ramps of X, Y, Z maps
+    # the plain differences are far above the noise, so an L1 prior would only see their sign, never the
+    # noise; subtracting the trend's differences leaves noise and detail (and still the full step at edges)
+    trend = _masked_blur(x, mask, options.trend_px * s) if options.trend_px > 0 else np.zeros_like(x)
     grad = np.zeros_like(x)
     for _ in range(options.iterations):
         grad.fill(0.0)
         _data_grad(x, i0, j0, fi, fj, z, w, eps, grad)
         if lam > 0:
-            _btv_grad(x, mask, shifts, coef, eps, lam, grad)
+            _btv_grad(x - trend, mask, shifts, coef, eps, lam, grad)
         x -= grad * inv_diag[None] * eps[:, None, None]
         x[:, ~mask] = 0.0
     x[:, ~valid] = np.nan

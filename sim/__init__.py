@@ -1,7 +1,21 @@
 """The simulated rig: scenes, a GL renderer of what the cameras see, truth, and `simulate`.
 
 ``simulate(scene, out_dir, ...)`` writes ``out_dir/session`` (a `fringescan-session/1` folder, see
-SESSION_FORMAT.md) and ``out_dir/truth`` (see `fringescan.sim.truth`).
+SESSION_FORMAT.md) and ``out_dir/truth`` (layout in `fringescan.sim.truth`).  The parts:
+
+- `fringescan.sim.rig`: `ProjectorModel`, `SimRig` (``SimRig.default(**overrides)``, ``to_rig()``).
+- `fringescan.sim.scenes`: ``make_scene("plane" | "sphere" | "head" | "moving-head", rig, seed)``.
+- `fringescan.sim.render`: ``Renderer(sim_rig, scene, RenderOptions(...))`` with
+  ``render_frame(index)`` (a `StereoFrame`), ``render_images(t, pattern_or_image)`` (one grab of
+  both cameras), ``render_linear`` (noise-free radiance), ``truth_maps(t)`` / ``truth_depth(t)``.
+- `fringescan.sim.truth`: `Truth` reads a truth folder back.
+- `fringescan.sim.gl`: the process's one offscreen GL context.
+
+Example::
+
+    from fringescan.sim import simulate
+    simulate("head", "/tmp/scan", frames=3, size=(1600, 1200), seed=1)
+    # or: fringescan simulate head --out /tmp/scan --frames 3
 """
 from __future__ import annotations
 

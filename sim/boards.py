@@ -26,8 +26,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-
-from fringescan.core.calibration import Board, Checkerboard, CharucoSpec
+from fringescan.core.calibration import Board, CharucoSpec, Checkerboard
 from fringescan.core.rig import CameraModel
 from fringescan.sim.rig import SimRig
 
@@ -137,7 +136,7 @@ def _albedo_fn(board: Board):
             sheet = (u >= -margin) & (u < W + margin) & (v >= -margin) & (v < H + margin)
             return np.where(sheet, out, np.nan)
         return albedo, (-margin, W + margin, -margin, H + margin)
-    raise ValueError(f"board must be a Checkerboard or CharucoSpec, got {type(board).__name__}")
+    raise TypeError(f"board must be a Checkerboard or CharucoSpec, got {type(board).__name__}")
 
 
 def _feature_points(board: Board) -> np.ndarray:
@@ -169,7 +168,7 @@ class BoardSimulator:
                  distance_mm: tuple[float, float] | None = None, max_tilt_deg: float = 40.0,
                  max_roll_deg: float = 180.0):
         if not isinstance(sim_rig, SimRig):
-            raise ValueError(f"sim_rig must be a SimRig, got {type(sim_rig).__name__}")
+            raise TypeError(f"sim_rig must be a SimRig, got {type(sim_rig).__name__}")
         self.sim_rig = sim_rig
         self.board = board
         self.options = options or ViewOptions()
@@ -189,7 +188,7 @@ class BoardSimulator:
         self.max_tilt_rad = math.radians(max_tilt_deg)
         self.max_roll_rad = math.radians(max_roll_deg)
         self._rays = {c: CameraRays(sim_rig.camera(c)) for c in CAMERAS}
-        self._albedo, _ = _albedo_fn(board)
+        self._albedo, self._extent = _albedo_fn(board)
 
     # ------------------------------------------------------------------ poses
     def random_poses(self, n: int, rng: np.random.Generator | int | None = None,
@@ -269,7 +268,12 @@ class BoardSimulator:
         w_ = G[2, 0] * xn + G[2, 1] * yn + G[2, 2]
         u = (G[0, 0] * xn + G[0, 1] * yn + G[0, 2]) / w_
         v = (G[1, 0] * xn + G[1, 1] * yn + G[1, 2]) / w_
-        refl = self._reflectance(u, v)
+        # The print only where the sheet can be (a margin covers the pixels straddling its edge).
+        u0, u1, v0, v1 = self._extent
+        pad = 0.05 * (u1 - u0)
+        on = (u > u0 - pad) & (u < u1 + pad) & (v > v0 - pad) & (v < v1 + pad)
+        refl = np.full(u.shape, self.options.background)
+        refl[on] = self._reflectance(u[on], v[on])
 
         # Supersample pixels where the print changes within the 3x3 neighbourhood.
         k = np.ones((3, 3), np.uint8)
@@ -348,7 +352,7 @@ class RampWall:
     def __init__(self, sim_rig: SimRig, *, ambient: float = 0.1, exposure: float = 0.75,
                  blur_sigma_px: float = 1.0, noise_sigma: float = 1.5, wall_distance_mm: float | None = None):
         if not isinstance(sim_rig, SimRig):
-            raise ValueError(f"sim_rig must be a SimRig, got {type(sim_rig).__name__}")
+            raise TypeError(f"sim_rig must be a SimRig, got {type(sim_rig).__name__}")
         self.sim_rig = sim_rig
         self.ambient, self.exposure, self.noise_sigma = ambient, exposure, noise_sigma
         proj = sim_rig.projector

@@ -53,7 +53,7 @@ class Mesh:
             return self.normals
         return vertex_normals(self.vertices, self.faces)
 
-    def transformed(self, R: np.ndarray, t: np.ndarray) -> "Mesh":
+    def transformed(self, R: np.ndarray, t: np.ndarray) -> Mesh:
         """The mesh moved rigidly: ``X' = R @ X + t`` (normals rotated)."""
         n = None if self.normals is None else (self.normals @ np.asarray(R, np.float64).T).astype(np.float32)
         return Mesh(self.vertices @ np.asarray(R).T + np.asarray(t), self.faces, self.uv, self.texture, n)

@@ -4,7 +4,7 @@ the projector, and the truth behind it.
 Light model, per camera pixel (linear units, then the camera):
 
     radiance = albedo * (ambient + E(x_proj) * visible * cos(incidence) * (d_ref / d)^2)
-    DN       = exposure * full_scale * blur(radiance) + shot noise + read noise, rounded, clipped
+    DN       = exposure * full_scale / (1 + ambient) * blur(radiance) + shot + read noise, rounded, clipped
 
 ``E`` is the light the projector emits at the projector pixel ``x_proj`` the surface point maps to
 (projective texturing): the command pattern through the projector's response (gamma, black level),
@@ -16,8 +16,9 @@ contrast loss of pixel integration and blur), because the three are shaded from 
 with identical geometry.
 
 Geometry per camera: one rasterisation straight onto the sensor grid, the lens distortion
-(OpenCV model) applied to the vertices (the meshes are fine, a few pixels a triangle, so the
-distortion is linear across each triangle to well under 0.01 px), shading all patterns at once
+(OpenCV model) applied to the vertices (meshes with triangles longer than `MAX_EDGE_PX` pixels
+are split at edge midpoints first, so the distortion is linear across each triangle to a few
+thousandths of a pixel), shading all patterns at once
 into several colour targets, with multi-sample anti-aliasing (``msaa_samples`` coverage samples a
 pixel, resolved by averaging) and the fringe evaluated at the pixel centre.
 
@@ -34,12 +35,11 @@ from dataclasses import dataclass, field
 import cv2
 import moderngl
 import numpy as np
-
 from fringescan.core.records import StereoFrame, Triplet
 from fringescan.core.rig import CameraModel
 from fringescan.sim.gl import context
-from fringescan.sim.mesh import Mesh
-from fringescan.sim.rig import SimRig
+from fringescan.sim.mesh import Mesh, midpoint_subdivide
+from fringescan.sim.rig import SimRig, apply_rows
 
 CAMERAS = ("left", "right")
 PATTERNS = ("pos", "neg", "white")
@@ -53,7 +53,9 @@ class RenderOptions:
     msaa_samples : multi-sample anti-aliasing coverage samples per pixel (0 = off).
     bit_depth : 8 or 16 (PNG output).  color : RGB images (albedo in colour) or grey.
     exposure : fraction of full scale for white on an albedo-1 surface facing the projector at its
-        reference distance.  ambient : ambient light, as a fraction of that projector white.
+        reference distance, ambient light included (the camera is exposed for the brightest white,
+        so strong ambient light leaves less range for the fringes).  ambient : ambient light, as a
+        fraction of that projector white.
     read_noise_dn : read noise sigma in grey levels of an 8-bit scale (1/255 of full scale),
         whatever the bit depth.  full_well_e : electrons at full scale (shot noise; 0 = none).
     camera_blur_px : Gaussian defocus sigma, camera pixels (0 = sharp).
@@ -62,6 +64,10 @@ class RenderOptions:
     profile_oversample : samples per projector pixel of the 1-D fringe profiles (at most what a
         16384-texel texture holds).
     frame_rate_hz : triplets per second (the ``t`` of each frame's meta.json).
+    pattern_interval_frames : time between the pos, neg and white exposures of a frame, in frames
+        (1/3 = back-to-back at three times the frame rate).  With a moving scene the three images
+        then see the scene at t, t + dt, t + 2 dt, as a real sequential capture does; 0 (the
+        default) shows all three at t, where the ideal model holds.  Truth is at t.
     """
 
     msaa_samples: int = 4
@@ -77,6 +83,7 @@ class RenderOptions:
     shadow_scale: int = 2
     profile_oversample: int = 12
     frame_rate_hz: float = 20.0
+    pattern_interval_frames: float = 0.0
 
     def __post_init__(self) -> None:
         if self.msaa_samples not in (0, 1, 2, 4, 8):
@@ -93,6 +100,8 @@ class RenderOptions:
             raise ValueError(f"profile_oversample must be >= 1, got {self.profile_oversample}")
         if self.frame_rate_hz <= 0:
             raise ValueError(f"frame_rate_hz must be > 0, got {self.frame_rate_hz}")
+        if not 0 <= self.pattern_interval_frames < 1:
+            raise ValueError(f"pattern_interval_frames must be in [0, 1), got {self.pattern_interval_frames}")
 
 
 _VERT_CAMERA = """
@@ -273,7 +282,7 @@ class Renderer:
 
     def __init__(self, sim_rig: SimRig, scene, options: RenderOptions | None = None):
         if not isinstance(sim_rig, SimRig):
-            raise ValueError(f"sim_rig must be a SimRig, got {type(sim_rig).__name__}")
+            raise ValueError(f"sim_rig must be a SimRig, got {type(sim_rig).__name__}")  # noqa: TRY004 (bad input is a ValueError here)
         if not hasattr(scene, "mesh_at"):
             raise ValueError(f"scene must have mesh_at(t), got {type(scene).__name__}")
         self.rig = sim_rig
@@ -301,6 +310,10 @@ class Renderer:
         self._proj_id_tex = None
 
         mesh0 = scene.mesh_at(0.0)
+        # the lens distortion is applied per vertex: split coarse triangles until each spans a few
+        # tens of pixels at most, so the distortion is linear across it (the surface is unchanged)
+        self._refine = self._refine_levels(mesh0)
+        mesh0 = refine(mesh0, self._refine)
         tex = np.ascontiguousarray(mesh0.texture)
         self._albedo = self.ctx.texture((tex.shape[1], tex.shape[0]), 3, tex.tobytes())
         self._albedo.build_mipmaps()
@@ -314,6 +327,8 @@ class Renderer:
         self._shadow_t: float | None = None
         self._profiles: dict = {}
         self._image_cache: dict = {}
+        self._ring = None
+        self._truth_cache = None
         self._targets = {name: self._make_target(name) for name in CAMERAS}
 
     # ---- set-up -------------------------------------------------------------------------------
@@ -362,7 +377,7 @@ class Renderer:
         static = bool(getattr(self.scene, "static", False))
         if self._mesh is not None and (static or self._mesh_t == t):
             return self._mesh
-        mesh = self.scene.mesh_at(t)
+        mesh = refine(self.scene.mesh_at(t), self._refine)
         if len(mesh.vertices) != self._nverts or len(mesh.faces) != self._nfaces:
             raise ValueError(f"scene changed topology at t={t}: {len(mesh.vertices)} vertices, "
                              f"expected {self._nverts}")
@@ -371,6 +386,26 @@ class Renderer:
         self._vbo.write(np.ascontiguousarray(data).tobytes())
         self._mesh, self._mesh_t, self._shadow_t = mesh, t, None
         return mesh
+
+    MAX_EDGE_PX = 32.0
+
+    def _refine_levels(self, mesh: Mesh) -> int:
+        """Midpoint subdivisions needed for every edge to span at most `MAX_EDGE_PX` pixels."""
+        v, f = mesh.vertices, mesh.faces
+        longest = 0.0
+        for name in CAMERAS:
+            cam = self.rig.camera(name)
+            if not np.any(cam.dist):
+                continue
+            R, T = self.rig.pose(name)
+            z = apply_rows(v, R, T)[:, 2]
+            for a, b in ((0, 1), (1, 2), (2, 0)):
+                za, zb = z[f[:, a]], z[f[:, b]]
+                front = (za > NEAR_MM) & (zb > NEAR_MM)
+                length = np.linalg.norm(v[f[front, a]] - v[f[front, b]], axis=1)
+                px = length * cam.K[0, 0] / np.minimum(za[front], zb[front])
+                longest = max(longest, float(px.max(initial=0.0)))
+        return int(min(6, max(0, np.ceil(np.log2(max(longest, 1.0) / self.MAX_EDGE_PX)))))
 
     def _set_proj_uniforms(self, prog) -> None:
         p = self.rig.projector
@@ -550,7 +585,8 @@ class Renderer:
         """Linear radiance -> camera image: exposure, defocus, shot + read noise, rounding, clipping."""
         o = self.options
         full = 255.0 if o.bit_depth == 8 else 65535.0
-        dn = np.multiply(radiance, np.float32(o.exposure * full), dtype=np.float32)
+        # exposure set for the brightest white: projector white plus the ambient light
+        dn = np.multiply(radiance, np.float32(o.exposure * full / (1.0 + o.ambient)), dtype=np.float32)
         if o.camera_blur_px > 0:
             dn = cv2.GaussianBlur(dn, (0, 0), o.camera_blur_px)
         if o.noise and rng is not None:
@@ -590,7 +626,13 @@ class Renderer:
         key = ("frame",)
         if key not in self._profiles:
             self._profiles[key] = self._profile_texture(self.fringe_profiles(PATTERNS))
-        lin = self._render(float(index), self._profiles[key], 3, 1)
+        dt = float(self.options.pattern_interval_frames)
+        if dt > 0 and not getattr(self.scene, "static", False):
+            # sequential capture: each pattern sees the scene where it is at its own exposure
+            per = [self.render_linear(index + k * dt, name) for k, name in enumerate(PATTERNS)]
+            lin = {cam: np.stack([p[cam] for p in per]) for cam in CAMERAS}
+        else:
+            lin = self._render(float(index), self._profiles[key], 3, 1)
         jobs = [(ci, name, k) for ci, name in enumerate(CAMERAS) for k in range(3)]
 
         def camera(job):
@@ -638,6 +680,13 @@ class Renderer:
         NaN where unlit), "points": (H, W, 3) float64 mm in the left frame (NaN where no surface)},
         "right": ...}."""
         mesh = self.mesh_at(t)
+        if self._truth_cache is not None and self._truth_cache[0] is mesh:
+            return self._truth_cache[1]   # a static scene: the same truth every frame
+        out = self._truth_maps(mesh)
+        self._truth_cache = (mesh, out)
+        return out
+
+    def _truth_maps(self, mesh: Mesh) -> dict[str, dict[str, np.ndarray]]:
         V = mesh.vertices
         F = mesh.faces.astype(np.int64)
         p = self.rig.projector
@@ -648,10 +697,9 @@ class Renderer:
             w, h = tgt.cam.size
             rays = tgt.rays
             d = np.concatenate([rays, np.ones((len(rays), 1))], 1)
-            Vc = V @ tgt.R.T + tgt.T
+            Vc = apply_rows(V, tgt.R, tgt.T)
             best = np.full(len(rays), np.nan)
             best_tri = np.full(len(rays), -1, np.int64)
-            ri, ci = (a.ravel() for a in np.mgrid[0:h, 0:w])
             # the triangle rasterised at the pixel centre first
             tri0 = ids.reshape(-1).astype(np.int64) - 1
             todo = np.flatnonzero(tri0 >= 0)
@@ -662,9 +710,11 @@ class Renderer:
             # the rasteriser snaps vertices to 1/256 px: a ray just past an edge belongs to a
             # neighbour, possibly a sliver covering no pixel centre; search the triangles around
             # the vertices of those rasterised in the 3x3 neighbourhood
-            miss = np.flatnonzero(np.isnan(best) & (nd_max3(ids).reshape(-1) > 0))
+            miss = np.flatnonzero(np.isnan(best) & (tri0 >= 0))
             if miss.size:
-                ring = _vertex_triangles(F, len(V))
+                if self._ring is None:  # same topology at every t
+                    self._ring = _vertex_triangles(F, len(V))
+                ring = self._ring
                 for i in miss:
                     y, x = divmod(int(i), w)
                     near = ids[max(y - 1, 0):y + 2, max(x - 1, 0):x + 2].reshape(-1).astype(np.int64) - 1
@@ -676,10 +726,10 @@ class Renderer:
                         best[i], best_tri[i] = zc[k], cand[k]
             depth = best.reshape(h, w)
             Xc = d * best[:, None]
-            Xl = (Xc - tgt.T) @ tgt.R        # = R^T (Xc - T), row-wise
+            Xl = apply_rows(Xc - tgt.T, tgt.R.T)        # R^T (Xc - T)
             # lit: the projector sees this point first (its triangle, or one within 0.05 mm)
             xp = p.project(Xl)
-            Xp_z = (Xl @ p.R.T + p.T)[:, 2]
+            Xp_z = apply_rows(Xl, p.R, p.T)[:, 2]
             inside = np.isfinite(best) & (xp[:, 0] > -0.5) & (xp[:, 0] < p.size[0] - 0.5) & \
                 (xp[:, 1] > -0.5) & (xp[:, 1] < p.size[1] - 0.5) & (Xp_z > 0)
             lit = np.zeros(len(rays), bool)
@@ -717,11 +767,6 @@ class Renderer:
         return {k: v["depth"] for k, v in self.truth_maps(t).items()}
 
 
-def nd_max3(a: np.ndarray) -> np.ndarray:
-    """3x3 maximum filter (edges replicated)."""
-    return cv2.dilate(np.ascontiguousarray(a, np.float32), np.ones((3, 3), np.uint8))
-
-
 def _vertex_triangles(F: np.ndarray, n_vertices: int):
     """A function giving the triangles incident to any of the given vertex indices."""
     flat = F.reshape(-1)
@@ -733,6 +778,22 @@ def _vertex_triangles(F: np.ndarray, n_vertices: int):
         return np.concatenate([tri_of[starts[v]:starts[v + 1]] for v in vertices])
 
     return ring
+
+
+def refine(mesh: Mesh, levels: int) -> Mesh:
+    """``mesh`` with every triangle split in four ``levels`` times at edge midpoints (same surface)."""
+    if levels <= 0:
+        return mesh
+    v, f = mesh.vertices, mesh.faces
+    uv = mesh.uv.astype(np.float64)
+    n = mesh.vertex_normals().astype(np.float64)
+    for _ in range(levels):
+        v2, f2 = midpoint_subdivide(v, f)
+        uv, _ = midpoint_subdivide(uv, f)
+        n, _ = midpoint_subdivide(n, f)
+        v, f = v2, f2
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    return Mesh(v, f, uv, mesh.texture, n.astype(np.float32))
 
 
 def _ray_triangle_depth(d: np.ndarray, tri: np.ndarray, plane_only: bool = False, eps: float = 1e-3) -> np.ndarray:

@@ -10,7 +10,6 @@ import math
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-
 from fringescan.core.rig import CameraModel, Rig
 
 
@@ -26,12 +25,13 @@ def rotation_xyz(rx_rad: float, ry_rad: float, rz_rad: float) -> np.ndarray:
 
 
 def look_at(centre: np.ndarray, target: np.ndarray, roll_rad: float = 0.0,
-            down: np.ndarray = np.array([0.0, 1.0, 0.0])) -> np.ndarray:
+            down: np.ndarray | None = None) -> np.ndarray:
     """World-to-device rotation (3, 3) for a device at ``centre`` whose z axis points at ``target``.
 
     The device's y axis is as close as possible to ``down`` (image rows go down), then rolled by
     ``roll_rad`` about the optical axis.
     """
+    down = np.array([0.0, 1.0, 0.0]) if down is None else np.asarray(down, float)
     z = np.asarray(target, float) - np.asarray(centre, float)
     z /= np.linalg.norm(z)
     x = np.cross(down, z)
@@ -39,6 +39,16 @@ def look_at(centre: np.ndarray, target: np.ndarray, roll_rad: float = 0.0,
     y = np.cross(z, x)
     R = np.stack([x, y, z])  # rows: device axes in world coordinates
     return rotation_xyz(0.0, 0.0, roll_rad) @ R
+
+
+def apply_rows(X: np.ndarray, M: np.ndarray, t: np.ndarray | None = None) -> np.ndarray:
+    """``X @ M.T + t`` for tall (..., 3) arrays without BLAS (a (N, 3) x (3, 3) product is slower
+    through a multi-threaded BLAS on a loaded machine than this plain loop)."""
+    X = np.asarray(X, np.float64)
+    out = np.einsum("...j,kj->...k", X, np.asarray(M, np.float64))
+    if t is not None:
+        out += np.asarray(t, np.float64)
+    return out
 
 
 def _rotation(name: str, R: np.ndarray) -> np.ndarray:
@@ -124,8 +134,7 @@ class ProjectorModel:
 
     def project(self, X: np.ndarray) -> np.ndarray:
         """Projector pixel coordinates (..., 2) float64 of points X (..., 3) mm in the left frame."""
-        Xp = np.asarray(X, np.float64) @ self.R.T + self.T
-        uvw = Xp @ self.K.T
+        uvw = apply_rows(apply_rows(X, self.R, self.T), self.K)
         with np.errstate(divide="ignore", invalid="ignore"):
             return uvw[..., :2] / uvw[..., 2:3]
 
@@ -151,7 +160,7 @@ class ProjectorModel:
                 "axis": {"point": self.centre.tolist(), "direction": self.axis_direction.tolist()}}
 
     @staticmethod
-    def from_json(d: dict) -> "ProjectorModel":
+    def from_json(d: dict) -> ProjectorModel:
         keys = ("K", "size", "R", "T", "period_px", "phase0_rad", "gamma", "precompensated",
                 "black_level", "defocus_px", "pixelated", "levels", "reference_distance_mm")
         return ProjectorModel(**{k: d[k] for k in keys if k in d})
@@ -219,7 +228,7 @@ class SimRig:
         step_cam_px = step_mm * cam.K[0, 0] / z_cam * np.linalg.norm((Rc @ d)[:2])
         return float(self.projector.period_px * step_cam_px)
 
-    def with_projector(self, **changes) -> "SimRig":
+    def with_projector(self, **changes) -> SimRig:
         return replace(self, projector=replace(self.projector, **changes))
 
     def to_json(self) -> dict:
@@ -229,7 +238,7 @@ class SimRig:
                 "subject_point": self.subject_point.tolist()}
 
     @staticmethod
-    def from_json(d: dict) -> "SimRig":
+    def from_json(d: dict) -> SimRig:
         cams = {k: CameraModel(np.array(v["K"]), np.array(v["dist"]), tuple(v["size"]))
                 for k, v in d["cameras"].items()}
         return SimRig(cams["left"], cams["right"], np.array(d["R"]), np.array(d["T"]),
@@ -242,7 +251,7 @@ class SimRig:
                 projector_size: tuple[int, int] = (1280, 800), projector_focal_px: float = 2200.0,
                 projector_offset_mm: tuple[float, float, float] = (0.0, -80.0, 10.0),
                 projector_roll_deg: float = 1.5, period_px: float | None = None,
-                period_camera_px: float | None = None, **projector_kw) -> "SimRig":
+                period_camera_px: float | None = None, **projector_kw) -> SimRig:
         """A rig like the paper's: 1600x1200 cameras (16 mm lens, 5.86 um pixels: f = 2730 px at that
         size, scaled with the width), ``baseline_mm`` apart along the left camera's x, each turned
         towards the subject by ``toe_in_deg`` (0 = parallel; the optical axes meet at the subject for

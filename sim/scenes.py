@@ -17,9 +17,14 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-
-from fringescan.sim.mesh import Mesh, load_obj, midpoint_subdivide, taubin_smooth, vertex_normals
-from fringescan.sim.rig import SimRig, rotation_xyz
+from fringescan.sim.mesh import (
+    Mesh,
+    load_obj,
+    midpoint_subdivide,
+    taubin_smooth,
+    vertex_normals,
+)
+from fringescan.sim.rig import SimRig, apply_rows, rotation_xyz
 
 SCENES = ("plane", "sphere", "head", "moving-head")
 ASSETS = Path(__file__).resolve().parent / "assets"
@@ -287,9 +292,8 @@ class HeadScene:
             jaw, cheek = self.expression_at(t)
             P = P + np.outer(self._jaw_w, [0.0, -self.jaw_drop_mm * jaw, 1.5 * jaw]) + \
                 self._cheek_dir * (self.cheek_puff_mm * cheek)
-        subject = (P - self._c_obj) @ self._R_obj.T
         R, tvec = self.pose_at(t)
-        world = subject @ R.T + tvec
+        world = apply_rows(P - self._c_obj, R @ self._R_obj, tvec)
         normals = vertex_normals(world, base.pos_faces)
         return Mesh(world[base.render_pos], base.render_faces, base.render_uv, base.texture,
                     normals[base.render_pos])

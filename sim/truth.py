@@ -32,8 +32,7 @@ import json
 from pathlib import Path
 
 import numpy as np
-
-from fringescan.sim.rig import ProjectorModel, SimRig
+from fringescan.sim.rig import ProjectorModel, SimRig, apply_rows
 
 CAMERAS = ("left", "right")
 
@@ -96,7 +95,7 @@ class Truth:
         gx, gy = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
         n = undistort_pixels(c, np.stack([gx.ravel(), gy.ravel()], 1))
         Xc = np.concatenate([n, np.ones((len(n), 1))], 1) * depth.reshape(-1, 1)
-        return ((Xc - T) @ R).reshape(h, w, 3)
+        return apply_rows(Xc - T, R.T).reshape(h, w, 3)
 
 
 def write_truth_static(truth_dir: Path, sim_rig: SimRig, scene_doc: dict) -> None:

@@ -3,12 +3,25 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from fringescan.core.calibration import (CalibrationOptions, Checkerboard, CharucoSpec, Detection,
-                                         canonical_corner_grid,
-                                         board_motion_px, calibrate_stereo, coverage_map, detect_board,
-                                         epipolar_errors_px, fit_response, isotonic, lit_region,
-                                         measure_response, new_coverage_cells, parse_board, view_novelty_px)
+from fringescan.core.calibration import (
+    CalibrationOptions,
+    CharucoSpec,
+    Checkerboard,
+    Detection,
+    board_motion_px,
+    calibrate_stereo,
+    canonical_corner_grid,
+    coverage_map,
+    detect_board,
+    epipolar_errors_px,
+    fit_response,
+    isotonic,
+    lit_region,
+    measure_response,
+    new_coverage_cells,
+    parse_board,
+    view_novelty_px,
+)
 from fringescan.sim.boards import BoardSimulator, ViewOptions
 from fringescan.sim.rig import SimRig
 
@@ -215,7 +228,7 @@ def test_fit_response_any_monotone_curve_and_noise():
     levels = np.arange(0, 256, 8).tolist() + [255]
     levels = np.array(levels)
     c = np.arange(256) / 255.0
-    s_curve = lambda x: 0.5 - 0.5 * np.cos(np.pi * x)  # noqa: E731  (not a power law)
+    s_curve = lambda x: 0.5 - 0.5 * np.cos(np.pi * x)
     rng = np.random.default_rng(4)
     noisy = 5 + 200 * s_curve(levels / 255.0) + rng.normal(0, 0.3, levels.size)
     assert np.any(np.diff(noisy) < 0)  # the flat ends are no longer monotone
@@ -256,3 +269,14 @@ def test_measure_response_checks_the_ramp():
         measure_response({0: {"left": img, "right": img}, 255: {"left": img}})
     with pytest.raises(ValueError, match="empty"):
         measure_response({})
+
+
+def test_rgb_and_16_bit_images_detect_like_gray(small_rig):
+    board = Checkerboard(9, 6, 20.0)
+    sim = BoardSimulator(small_rig, board, ViewOptions(noise_sigma=0.5))
+    pose = sim.random_poses(1, 2)[0]
+    gray = sim.render("left", pose, 0)
+    truth = sim.project_points("left", pose, board.object_points())
+    for img in (np.repeat(gray[..., None], 3, axis=2), gray.astype(np.uint16) * 257):
+        det = detect_board(img, board)
+        assert det is not None and np.linalg.norm(det.corners - truth, axis=1).max() < 0.4

@@ -13,10 +13,23 @@ import math
 
 import numpy as np
 import pytest
-
 from fringescan.calibration import LiveCalibrator, LiveOptions
-from fringescan.core.calibration import Checkerboard, CharucoSpec, calibrate_stereo, detect_board, measure_response
-from fringescan.sim.boards import BoardSimulator, open_sim_devices, ramp_levels, render_ramp, write_ramp, write_views
+from fringescan.core.calibration import (
+    CharucoSpec,
+    Checkerboard,
+    calibrate_stereo,
+    detect_board,
+    measure_response,
+    view_novelty_px,
+)
+from fringescan.sim.boards import (
+    BoardSimulator,
+    open_sim_devices,
+    ramp_levels,
+    render_ramp,
+    write_ramp,
+    write_views,
+)
 from fringescan.sim.rig import SimRig
 
 
@@ -131,7 +144,7 @@ def test_calibrate_command_from_folders(tmp_path, capsys):
 def test_live_loop_on_simulated_devices():
     rig = SimRig.default(size=(640, 480), gamma=2.2, baseline_mm=170.0)
     board = Checkerboard(9, 6, 20.0)
-    projector, cameras, scene = open_sim_devices(rig, board, seed=6, n_poses=8)
+    projector, cameras, _ = open_sim_devices(rig, board, seed=6, n_poses=8)
     states = []
     live = LiveCalibrator(projector, cameras, board, LiveOptions(views=6),
                           on_update=lambda imgs, st: states.append((st.still_count, st.accepted)))
@@ -141,16 +154,17 @@ def test_live_loop_on_simulated_devices():
     # views are taken only when still: never two from one held pose, never from a moving board
     accepted_at = [i for i in range(1, len(states)) if states[i][1] > states[i - 1][1]]
     assert all(states[i - 1][0] >= 1 for i in accepted_at)
+    for i in range(1, len(live.accepted)):
+        assert view_novelty_px([a["left"] for a in live.accepted[:i]], live.accepted[i]["left"]) > 5.0
     cal = live.calibrate()
     e = rig_errors(rig, cal.rig)
     assert e["focal"] < 0.003 and e["pp_px"] < 3.0 and e["baseline_mm"] < 0.3
 
 
 def test_live_command_saves_rerun_recording(tmp_path):
-    from rerun.chunk import RrdReader
-
     from fringescan.cli import main
     from fringescan.session import read_rig
+    from rerun.chunk import RrdReader
 
     rrd = tmp_path / "calib.rrd"
     out = tmp_path / "rig.json"
@@ -166,3 +180,61 @@ def test_live_command_saves_rerun_recording(tmp_path):
     for entity in ("/calibration/left/image", "/calibration/right/image/corners", "/calibration/status",
                    "/calibration/accepted", "/world/right"):
         assert any(p.rstrip("/") == entity for p in paths), f"{entity} missing from {sorted(paths)}"
+
+
+def _grid_normals(points: np.ndarray) -> np.ndarray:
+    """(H, W, 3) unit normals of an organised (H, W, 3) point grid (NaN where undefined)."""
+    n = np.cross(np.gradient(points, axis=1), np.gradient(points, axis=0))
+    with np.errstate(invalid="ignore"):
+        return n / np.linalg.norm(n, axis=2, keepdims=True)
+
+
+def _align_rigidly(points: np.ndarray, target: np.ndarray, normals: np.ndarray, iters: int = 20) -> np.ndarray:
+    """Point-to-plane ICP of ``points`` onto the surface sampled by ``target`` (with ``normals``).
+
+    The paper scores its scans this way (ICP against a laser scan): a calibration places the
+    world frame (the left camera as calibrated) a fraction of a degree off the true one, which moves
+    the whole cloud rigidly; the shape is what the calibration must get right.
+    """
+    import cv2
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(target)
+    p = points.copy()
+    for _ in range(iters):
+        d, i = tree.query(p)
+        keep = d < max(np.percentile(d, 95), 0.05)
+        a, q, n = p[keep], target[i[keep]], normals[i[keep]]
+        x = np.linalg.lstsq(np.concatenate([np.cross(a, n), n], axis=1), ((q - a) * n).sum(1), rcond=None)[0]
+        p = p @ cv2.Rodrigues(x[:3])[0].T + x[3:]
+    return p
+
+
+def test_calibrated_rig_reconstructs_like_the_true_rig(tmp_path):
+    """Issue 4's third figure: a head scanned with the calibrated rig.json, within 10% of the true one."""
+    from fringescan.reconstruction import reconstruct_frame
+    from fringescan.session import SessionReader
+    from fringescan.sim import simulate
+    from fringescan.sim.metrics import MeshDistance
+    from fringescan.sim.truth import Truth
+
+    rig = SimRig.default(size=(640, 480))
+    session = simulate("head", tmp_path / "scan", frames=1, size=(640, 480), seed=1, rig=rig)
+    truth = Truth(session.parent / "truth")
+    cal = calibrate_sim(rig, Checkerboard(9, 6, 20.0), seed=1)
+    frame = SessionReader(session).read_frame(0)
+    grid = truth.points(0, "left")
+    target, normals = grid.reshape(-1, 3), _grid_normals(grid).reshape(-1, 3)
+    ok = np.all(np.isfinite(target), axis=1) & np.all(np.isfinite(normals), axis=1)
+    target, normals = target[ok], normals[ok]
+    dist = MeshDistance(*truth.mesh(0))
+    rng = np.random.default_rng(0)
+    scores = {}
+    for name, r in (("true", rig.to_rig()), ("calibrated", cal.rig)):
+        pts = reconstruct_frame(r, frame).cloud.points.astype(np.float64)
+        assert len(pts) > 20_000
+        sub = pts[rng.choice(len(pts), 20_000, replace=False)]
+        scores[name] = (float(dist(sub).mean()), float(dist(_align_rigidly(sub, target, normals)).mean()))
+    print("mean distance to truth (raw, rigidly aligned), mm:", scores)
+    assert scores["calibrated"][1] <= 1.10 * scores["true"][1]
+    assert scores["calibrated"][0] < 1.0  # before alignment: the frame offset, well under a millimetre

@@ -210,3 +210,44 @@ def test_genicam_backend_runs_the_real_producer_and_rejects_non_fringe_images(tm
     c = report.counters
     assert report.error is None and report.triplets_attempted == 2 and c.images_timed_out == 0
     assert c.triplets_accepted + c.discarded_torn == 2 and c.discarded_torn >= 1
+
+
+def test_v4l2_backend_end_to_end_on_image_sequences(tmp_path):
+    """Free-running V4L2 cameras (OpenCV image sequences holding a simulated rig's pos/neg/white
+    frames in capture order) with the headless projector window: triplets assemble, pass the checks
+    and reconstruct to the same cloud size as the frames reconstructed directly."""
+    import cv2
+
+    from fringescan.config import CameraConfig, ProjectorConfig
+    from fringescan.reconstruction import reconstruct_frame
+    from fringescan.session import write_rig
+    from fringescan.sim.render import Renderer, RenderOptions
+    from fringescan.sim.rig import SimRig
+    from fringescan.sim.scenes import make_scene
+
+    sim_rig = SimRig.default(size=(160, 120))
+    renderer = Renderer(sim_rig, make_scene("sphere", rig=sim_rig, seed=2), RenderOptions(seed=2))
+    frames = [renderer.render_frame(i) for i in range(2)]
+    for cam in ("left", "right"):
+        (tmp_path / cam).mkdir()
+        for i, frame in enumerate(frames):
+            for k, (_, img) in enumerate(getattr(frame, cam).items()):
+                cv2.imwrite(str(tmp_path / cam / f"img_{3 * i + k:03d}.png"), img)
+    write_rig(tmp_path / "rig.json", sim_rig.to_rig())
+    cfg = ScanConfig(backend="v4l2", rig=str(tmp_path / "rig.json"),
+                     projector=ProjectorConfig(headless=True),
+                     cameras={c: CameraConfig(source=str(tmp_path / c / "img_%03d.png")) for c in ("left", "right")})
+    devices = open_devices(cfg)
+    sizes = {}
+    try:
+        scanner = Scanner(devices, CaptureConfig(settle_s=0.0), drop_oldest=False,
+                          on_result=lambda item, result, fused, t: sizes.__setitem__(item.frame.index,
+                                                                                      len(result.cloud)))
+        report = scanner.run(frames=2)
+    finally:
+        devices.close()
+    c = report.counters
+    assert report.error is None and c.triplets_accepted == 2 and c.discarded_torn == 0
+    rig = sim_rig.to_rig()
+    assert sizes == {i: len(reconstruct_frame(rig, f).cloud) for i, f in enumerate(frames)}
+    assert min(sizes.values()) > 500

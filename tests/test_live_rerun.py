@@ -100,6 +100,12 @@ def test_cli_scan_records_and_replay_streams_the_same_clouds(tmp_path):
     assert [f for f, _ in scan_rows["/world/cloud"]] == [0, 1, 2]
     # PNG is lossless and the reconstruction deterministic: the same clouds
     assert replay_rows["/world/cloud"] == scan_rows["/world/cloud"]
+    # space-time fusion on top: one fused (non-empty) cloud per frame
+    fused_rrd = tmp_path / "fused.rrd"
+    assert main(["replay", str(session), "--frames", "2", "--spacetime", "--save", str(fused_rrd)]) == 0
+    fused_rows, _ = read_rrd(fused_rrd)
+    assert [f for f, _ in fused_rows["/world/fused"]] == [0, 1]
+    assert all(n > 0 for _, n in fused_rows["/world/fused"])
 
 
 def test_cli_errors_name_the_fault(tmp_path, capsys):

@@ -204,7 +204,8 @@ def test_half_period_phase_from_flanks(period):
     ok = np.isfinite(ph.psi)
     assert ok.mean() > 0.85
     psi_true = np.mod(phase, np.pi)
-    err = np.angle(np.exp(1j * (ph.psi - psi_true)))[ok]
+    # modulo pi: a pixel exactly on a crossing is the end (pi) of one half-period, the start (0) of the next
+    err = 0.5 * np.angle(np.exp(2j * (ph.psi - psi_true)))[ok]
     assert np.sqrt(np.mean(err ** 2)) < 0.06
     assert np.all(ph.segment[ok] >= 0)
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import scipy.ndimage as nd
-
 from fringescan.core.patterns import pattern_image
 from fringescan.sim.render import Renderer, RenderOptions
 from fringescan.sim.rig import SimRig
@@ -146,7 +145,7 @@ def test_shadowed_pixels_get_no_fringe_and_lit_ones_do():
         assert np.percentile(amp[unlit], 95) < 0.02 * white.max()
         assert np.median(white[unlit]) < 0.3 * np.median(white[lit])
         # lit: the fringes show (sin^2 averages 1/2)
-        s, den = _eq2(t)
+        s, _ = _eq2(t)
         assert np.mean(s[lit] ** 2) > 0.3
 
 
@@ -184,3 +183,46 @@ def test_render_images_by_name_and_by_image():
         r.render_images(0.0, np.zeros((10, 10), np.uint8))
     with pytest.raises(ValueError, match="pattern"):
         r.render_images(0.0, "stripes")
+
+
+def test_a_coarse_mesh_is_refined_so_the_lens_distortion_stays_exact():
+    """Two triangles spanning the view: the renderer splits them (the distortion is per vertex) and
+    the phase still follows the geometry."""
+    from fringescan.sim.mesh import Mesh
+
+    rig = SimRig.default(size=(320, 240), defocus_px=0.0, levels=0, toe_in_deg=4.0)
+    fine = make_scene("plane", rig, seed=5).mesh_at(0)
+    n = round(np.sqrt(len(fine.vertices))) - 1
+    corners = [0, n, (n + 1) * n, (n + 1) ** 2 - 1]
+    coarse = Mesh(fine.vertices[corners], np.array([[0, 1, 2], [1, 3, 2]], np.int32), fine.uv[corners],
+                  fine.texture, fine.normals[corners])
+
+    class TwoTriangles:
+        static = True
+
+        def mesh_at(self, t=0.0):
+            return coarse
+
+    r = Renderer(rig, TwoTriangles(), CLEAN)
+    assert len(r.mesh_at(0.0).faces) >= 2 * 4 ** 3
+    frame, truth = r.render_frame(0), r.truth_maps(0.0)
+    s, den = _eq2(frame.left)
+    phase = truth["left"]["phase"].astype(np.float64)
+    flank = _well_lit(phase, den) & (np.abs(np.sin(phase)) < 0.7)
+    assert flank.sum() > 1000
+    assert np.abs(np.arcsin(np.clip(s, -1, 1)) - np.arcsin(np.sin(phase)))[flank].max() < 0.01
+
+
+def test_sequential_capture_moves_the_subject_within_a_triplet():
+    rig = SimRig.default(size=(240, 180))
+    scene = make_scene("moving-head", rig, seed=2)
+    quiet = RenderOptions(noise=False)
+    at_once = Renderer(rig, scene, quiet).render_frame(3)
+    r = Renderer(rig, scene, RenderOptions(noise=False, pattern_interval_frames=1 / 3))
+    seq = r.render_frame(3)
+    assert np.array_equal(seq.left.pos, at_once.left.pos)           # the first exposure is at t
+    later = r._to_camera(r.render_linear(3 + 2 / 3, "white")["left"], None)
+    assert np.array_equal(seq.left.white, later)                     # the white one 2/3 frame later
+    assert np.abs(seq.left.white.astype(int) - at_once.left.white).mean() > 0.2
+    with pytest.raises(ValueError, match="pattern_interval_frames"):
+        RenderOptions(pattern_interval_frames=1.5)

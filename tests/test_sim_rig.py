@@ -5,7 +5,6 @@ import math
 
 import numpy as np
 import pytest
-
 from fringescan.session import read_rig, write_rig
 from fringescan.sim.rig import ProjectorModel, SimRig
 
@@ -85,7 +84,7 @@ def test_to_rig_round_trips_through_rig_json(tmp_path):
 def test_bad_projector_values_raise_naming_them(kw, match):
     rig = SimRig.default(size=(320, 240))
     p = rig.projector
-    args = dict(K=p.K, size=p.size, R=p.R, T=p.T)
+    args = {"K": p.K, "size": p.size, "R": p.R, "T": p.T}
     args.update(kw)
     with pytest.raises(ValueError, match=match):
         ProjectorModel(**args)

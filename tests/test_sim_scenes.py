@@ -1,9 +1,10 @@
 """Scenes: placement, analytic surfaces, and the moving head's motion, expression and occlusions."""
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
-
 from fringescan.sim.render import Renderer, RenderOptions
 from fringescan.sim.rig import SimRig
 from fringescan.sim.scenes import HeadScene, head_base, make_scene
@@ -71,12 +72,12 @@ def test_head_is_smooth_at_camera_resolution():
 def test_moving_head_moves_rigidly_and_changes_expression(seed):
     rig = SimRig.default()
     scene = make_scene("moving-head", rig, seed=seed)
-    meshes = [scene.mesh_at(float(t)) for t in range(0, 12)]
+    meshes = [scene.mesh_at(float(t)) for t in range(12)]
     assert len({len(m.vertices) for m in meshes}) == 1
     assert all(np.array_equal(m.faces, meshes[0].faces) for m in meshes)
     face = _face_vertices(scene)
     steps, residuals = [], []
-    for a, b in zip(meshes[:-1], meshes[1:]):
+    for a, b in itertools.pairwise(meshes):
         R, t = _kabsch(a.vertices[face], b.vertices[face])
         steps.append(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
         moved = a.vertices @ R.T + t

@@ -5,7 +5,6 @@ import json
 
 import numpy as np
 import pytest
-
 from fringescan.cli import main
 from fringescan.session import SessionReader
 from fringescan.sim import simulate

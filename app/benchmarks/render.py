@@ -17,7 +17,6 @@ def _clock() -> tuple[float, float]:
 
 def run(args) -> None:
     import numpy as np
-
     from fringescan.sim.render import Renderer, RenderOptions
     from fringescan.sim.rig import SimRig
     from fringescan.sim.scenes import make_scene
@@ -29,11 +28,11 @@ def run(args) -> None:
     print(f"render: {w}x{h}, {frames} frames per setting, {os.cpu_count()} cores, load average {load:.1f}")
     for scene_name in ("head", "moving-head"):
         scene = make_scene(scene_name, rig, seed=args.seed)
-        for msaa in (4, 2, 0):
-            (t0, c0) = _clock()
+        for msaa in (4, 0):  # llvmpipe's multisampling offers 4 samples (2 runs as 4)
+            t0, _ = _clock()
             r = Renderer(rig, scene, RenderOptions(seed=args.seed, msaa_samples=msaa))
             r.render_frame(0)  # warm-up: shader compile, uploads, profiles
-            (t1, c1) = _clock()
+            t1, _ = _clock()
             gl_w = gl_c = cam_w = cam_c = tot_w = tot_c = 0.0
             for i in range(1, frames + 1):
                 a = _clock()

@@ -30,8 +30,6 @@ from __future__ import annotations
 import argparse
 import sys
 
-from fringescan.core.calibration import ARUCO_DICTIONARIES
-
 
 def add_parser(p: argparse.ArgumentParser) -> None:
     p.formatter_class = argparse.RawDescriptionHelpFormatter
@@ -47,8 +45,9 @@ def add_parser(p: argparse.ArgumentParser) -> None:
     kind.add_argument("--charuco", metavar="SQUARESxSQUARES", help="ChArUco board squares, e.g. 7x5")
     board.add_argument("--square-mm", type=float, help="square side, mm")
     board.add_argument("--marker-mm", type=float, help="ChArUco marker side, mm")
-    board.add_argument("--dict", default="DICT_5X5_100", choices=ARUCO_DICTIONARIES, metavar="DICT",
-                       help="ChArUco marker dictionary (default DICT_5X5_100)")
+    board.add_argument("--dict", default="DICT_5X5_100", metavar="DICT",
+                       help="ChArUco marker dictionary, an OpenCV name such as DICT_4X4_50, DICT_5X5_100 "
+                            "(default), DICT_6X6_250, DICT_APRILTAG_36h11")
     fit = p.add_argument_group("fit")
     fit.add_argument("--fix-k3", action="store_true", help="do not fit k3 (narrow lenses)")
     fit.add_argument("--rational", action="store_true", help="8-coefficient rational distortion model")
@@ -64,7 +63,7 @@ def add_parser(p: argparse.ArgumentParser) -> None:
     live.add_argument("--config", metavar="FILE.toml", help="device configuration (as for fringescan scan)")
     live.add_argument("--views", type=int, default=15, help="views to collect (default 15)")
     live.add_argument("--size", nargs=2, type=int, default=(800, 600), metavar=("W", "H"),
-                      help="sim: camera size (default 800 600)")
+                      help="sim and v4l2: camera image size (default 800 600)")
     live.add_argument("--seed", type=int, default=0, help="sim: seed of the board's poses and noise")
     live.add_argument("--save-views", metavar="DIR", help="write the accepted views as left_NNN.png / right_NNN.png")
     live.add_argument("--measure-response", action="store_true", help="show and measure the grey ramp after the views")
@@ -120,7 +119,8 @@ def run(args: argparse.Namespace) -> int:
         if board is None:
             raise ValueError("live calibration needs the board: --board COLSxROWS or --charuco SQUARESxSQUARES")
         if args.response:
-            raise ValueError("--response RAMP_DIR reads saved images; live, use --measure-response")
+            raise ValueError("--response RAMP_DIR needs --from DIR (board views) or --rig RIG.json (an existing "
+                             "calibration); to measure the ramp live, use --measure-response")
         rig, report, response = _live(args, board, options)
     write_rig(args.out, rig)
     if args.report:

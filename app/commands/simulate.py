@@ -39,6 +39,9 @@ def add_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pixelated", action="store_true", help="projector shows square pixels, not a continuous sine")
     p.add_argument("--msaa", type=int, default=4, choices=(0, 4),
                    help="anti-aliasing coverage samples per pixel (0 = off; llvmpipe offers 4)")
+    p.add_argument("--pattern-interval", type=float, default=0.0, metavar="FRAMES",
+                   help="time between the pos, neg and white exposures (frames; 1/3 = sequential capture "
+                        "at 3x the frame rate): a moving subject moves within a triplet")
     p.add_argument("--no-truth", action="store_true", help="write the session only")
 
 
@@ -60,7 +63,8 @@ def run(args: argparse.Namespace) -> int:
                          pixelated=args.pixelated)
     options = RenderOptions(seed=args.seed, bit_depth=args.bit_depth, color=args.color, ambient=args.ambient,
                             read_noise_dn=args.read_noise, noise=not args.no_noise,
-                            camera_blur_px=args.camera_blur, msaa_samples=args.msaa)
+                            camera_blur_px=args.camera_blur, msaa_samples=args.msaa,
+                            pattern_interval_frames=args.pattern_interval)
     t0 = time.perf_counter()
     session = simulate(args.scene, args.out, frames=args.frames, seed=args.seed, rig=rig, options=options,
                        measured_response=args.measured_response, truth=not args.no_truth, progress=True)
