@@ -13,7 +13,7 @@ import numpy as np
 
 from .core.axis import ProjectorAxis, estimate_axis, link_fringe_curves
 from .core.dense import DenseOptions, half_period_phase, match_dense, smooth_disparity
-from .core.fringes import Crossings, fringe_maps, find_crossings, sine_lut_from_response
+from .core.fringes import fringe_maps, find_crossings, sine_lut_from_response
 from .core.fusion import fuse_maps, left_right_consistent, remove_outliers
 from .core.localize import region_of_interest
 from .core.matching import MatchOptions, match_crossings
@@ -31,8 +31,8 @@ class ReconstructionOptions:
     use_face : localise the face on the white image (else: the well-modulated region only).
     linearise : "auto" (use rig.response_lut unless the session says the patterns were
         pre-compensated), True, or False.
-    prior_pass : match coarse rows first, then every row near the disparity they agree on.
-    coarse_rows : about how many rows the first matching pass uses.
+    coarse_rows : about how many rows the first matching pass uses (then every row is matched near the
+        disparity they agree on); at least the image height makes the first pass use every row.
     lr_tolerance_px : a dense pixel is kept when the other view's map holds its disparity within this.
     dense : bool, compute the intra-fringe dense maps (else the cloud is the sparse one).
     """
@@ -41,7 +41,6 @@ class ReconstructionOptions:
     min_modulation: float = 4.0
     use_face: bool = True
     linearise: str | bool = "auto"
-    prior_pass: bool = True
     coarse_rows: int = 160
     lr_tolerance_px: float = 0.5
     dense: bool = True
@@ -130,6 +129,14 @@ def _empty(index: int, rect, clock: _Clock, warnings: list[str], shape=None) -> 
                        warnings, rect)
 
 
+def _inner(mask: np.ndarray, margin_px: int = 3) -> np.ndarray:
+    """The mask shrunk by a margin: the last pixels before the image edge hold cut fringes."""
+    import cv2
+
+    k = np.ones((2 * margin_px + 1, 2 * margin_px + 1), np.uint8)
+    return cv2.erode(mask.astype(np.uint8), k, borderType=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
+
+
 def _crop(mask: np.ndarray, pad: int) -> tuple[int, int, int, int]:
     """(y0, y1, x0, x1) bounding box of a mask grown by ``pad`` pixels (whole image if empty)."""
     h, w = mask.shape
@@ -137,13 +144,6 @@ def _crop(mask: np.ndarray, pad: int) -> tuple[int, int, int, int]:
     if rows.size == 0:
         return 0, h, 0, w
     return (max(0, rows[0] - pad), min(h, rows[-1] + 1 + pad), max(0, cols[0] - pad), min(w, cols[-1] + 1 + pad))
-
-
-def _restrict(c: Crossings, keep: np.ndarray) -> tuple[Crossings, np.ndarray]:
-    idx = np.flatnonzero(keep)
-    rows = c.rows[idx]
-    rs = np.searchsorted(rows, np.arange(c.row_start.size), side="left").astype(np.int64)
-    return Crossings(c.x[idx], c.polarity[idx], rs, c.slope[idx]), idx
 
 
 def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptions | None = None,
@@ -172,14 +172,14 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     views = {}
     sine_lut = None
     meta = session_meta or {}
-    pre = bool(meta.get("precompensated", meta.get("projector", {}).get("precompensated", False))
-               if isinstance(meta.get("projector", {}), dict) else meta.get("precompensated", False))
+    proj_meta = meta.get("projector") if isinstance(meta.get("projector"), dict) else {}
+    pre = bool(meta.get("precompensated") or proj_meta.get("precompensated"))
     if rig.response_lut is not None and (o.linearise is True or (o.linearise == "auto" and not pre)):
         sine_lut = sine_lut_from_response(rig.response_lut)
     for cam in ("left", "right"):
         tri = getattr(frame, cam)
         r = {k: rectify_image(rect, cam, v) for k, v in tri.items()}
-        views[cam] = (r, rectified_valid(rect, cam, getattr(rig, cam).size))
+        views[cam] = (r, _inner(rectified_valid(rect, cam, getattr(rig, cam).size)))
     clock.lap("rectify")
     fms, regions = {}, {}
     for cam in ("left", "right"):
@@ -213,7 +213,7 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     mo = MatchOptions(o.match.occlusion_cost, o.match.texture_scale, o.match.width_scale, o.match.prior_scale,
                       (f * B / far + off, f * B / near + off))
     match = match_crossings(cross["left"], cross["right"], fms["left"].white, fms["right"].white, mo,
-                            coarse_rows=o.coarse_rows if o.prior_pass else 10 ** 9)
+                            coarse_rows=o.coarse_rows)
     clock.lap("matching")
     ok = match >= 0
     if ok.sum() < 10:
@@ -282,6 +282,13 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     disp_r = disparity["right"]
     disp_l = disparity["left"]
     cloud = fuse_maps(maps, disp_l)
+    # the sparse cloud keeps the change-overs the dense map confirms (a wrong match there is an
+    # isolated slip that the dense cleaning removed)
+    xi = np.clip(np.rint(cross["left"].x).astype(np.int64), 0, w - 1)
+    with np.errstate(invalid="ignore"):
+        d_sp = cross["left"].x - cross["right"].x[np.maximum(match, 0)]
+        confirmed = ok & (np.abs(disp_l[rows_l, xi] - d_sp) < 1.0)
+    sparse = sparse_all[confirmed].astype(np.float32)
     clock.lap("fusion")
     clock.ms["total"] = sum(clock.ms.values())
     return FrameResult(frame.index, cloud, maps, sparse, axis, clock.ms, warnings, rect,

@@ -43,16 +43,20 @@ class TemporalOptions:
     median_radius : radius of the reference median filter, camera pixels.
     texture_eps : noise scale of the texture channels, grey levels.
     age_decay : weight of a sample per frame of age (1: all frames of the window count alike).
+    bias_px : width (camera pixels) of the smooth range correction of registered frames against the
+        newest one (0: none); residuals beyond ``bias_clip_mm`` do not enter it.
     cpd, superres : options of the two stages.
     """
 
     registration_points: int = 3000
     min_agreement: float = 0.6
     gate_sigmas: float = 4.0
-    min_gate_mm: float = 0.25
+    min_gate_mm: float = 1.0
     median_radius: int = 2
     texture_eps: float = 3.0
     age_decay: float = 1.0
+    bias_px: float = 8.0
+    bias_clip_mm: float = 2.0
     cpd: CPDOptions = field(default_factory=CPDOptions)
     superres: SuperResOptions = field(default_factory=SuperResOptions)
 
@@ -76,6 +80,7 @@ class FusionReport:
     registration : the CPD outcome against the previous frame (None when there was none).
     agreement : share of registered points agreeing with the new frame.
     noise_mm : robust range noise of the new frame per camera, mm.
+    kept : share of the new frame's valid pixels that passed its own outlier test, per camera.
     maps : {"left", "right"}: the fused DenseMaps on each camera's HR grid (``scale`` times finer).
     timings_ms : per stage.  warnings : what went wrong, in words.
     """
@@ -86,6 +91,7 @@ class FusionReport:
     registration: CPDResult | None = None
     agreement: float | None = None
     noise_mm: dict[str, float] = field(default_factory=dict)
+    kept: dict[str, float] = field(default_factory=dict)
     maps: dict[str, DenseMaps] = field(default_factory=dict)
     timings_ms: dict[str, float] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
@@ -218,7 +224,7 @@ class TemporalFuser:
             xyz = m.xyz[v0:v1, u0:u1]
             valid = m.valid[v0:v1, u0:u1]
             rng_map = np.where(valid, np.linalg.norm(xyz - self.centres[cam].astype(np.float32), axis=2), np.nan)
-            ref = nanmedian_filter(rng_map, opt.median_radius)
+            ref = nanmedian_filter(rng_map, opt.median_radius, min_count=3)
             noise = _noise_mm(rng_map)
             noise = opt.min_gate_mm / opt.gate_sigmas if noise is None else noise
             gate = max(opt.min_gate_mm, opt.gate_sigmas * noise)
@@ -227,6 +233,7 @@ class TemporalFuser:
             cams[cam] = dict(box=(u0, v0, u1 - u0, v1 - v0), ref=ref, gate=gate, keep=keep, H=H,
                              xyz=xyz, tex=m.texture[v0:v1, u0:u1], valid=valid)
             report.noise_mm[cam] = noise
+            report.kept[cam] = float(keep.sum() / max(valid.sum(), 1))
         lap("reference")
 
         # --- registration points of the newest frame (both cameras), with normals ---------------------
@@ -282,8 +289,16 @@ class TemporalFuser:
                     continue
                 p = f.points[cam]
                 puv = project_rays(c["H"], p, self.centres[cam])
-                prng = np.linalg.norm(p - self.centres[cam].astype(np.float32), axis=1)
+                ray = p - self.centres[cam].astype(np.float32)
+                prng = np.linalg.norm(ray, axis=1)
                 refv, slope = _sample_reference(c["ref"], puv[:, 0] - u0, puv[:, 1] - v0)
+                if opt.bias_px > 0:
+                    # what the sparse registration left: a smooth range offset against the newest frame,
+                    # measured densely and removed along each camera ray
+                    bias = _smooth_bias(prng - refv, puv[:, 0] - u0, puv[:, 1] - v0, c["ref"].shape,
+                                        opt.bias_px, opt.bias_clip_mm)
+                    prng = prng - bias
+                    p = p - ray * (bias / np.maximum(prng + bias, 1e-6))[:, None]
                 w = np.where(np.isfinite(refv), np.abs(prng - refv) <= c["gate"] + 0.25 * slope, True)
                 w &= np.all(np.isfinite(puv), axis=1)
                 w = w.astype(np.float32) * opt.age_decay ** age
@@ -338,6 +353,28 @@ class TemporalFuser:
         return float(agree.sum() / seen.sum())
 
 
+def _smooth_bias(residual: np.ndarray, u: np.ndarray, v: np.ndarray, shape: tuple[int, int],
+                 sigma_px: float, clip_mm: float) -> np.ndarray:
+    """Low-pass of scattered range residuals (normalised Gaussian convolution on the crop grid), read back
+    at each sample; 0 where no residual is near.  residual, u, v : (N,) (NaN residual: no reference)."""
+    import cv2
+
+    h, w = shape
+    ok = np.isfinite(residual) & (np.abs(residual) < clip_mm) & np.isfinite(u) & np.isfinite(v)
+    iu = np.clip(np.rint(np.nan_to_num(u)).astype(np.int64), 0, w - 1)
+    iv = np.clip(np.rint(np.nan_to_num(v)).astype(np.int64), 0, h - 1)
+    idx = iv[ok] * w + iu[ok]
+    num = np.bincount(idx, residual[ok], minlength=h * w).reshape(h, w).astype(np.float32)
+    den = np.bincount(idx, minlength=h * w).reshape(h, w).astype(np.float32)
+    k = int(2 * np.ceil(3 * sigma_px) + 1)
+    num = cv2.GaussianBlur(num, (k, k), sigma_px)
+    den = cv2.GaussianBlur(den, (k, k), sigma_px)
+    field = np.where(den > 0.05, num / np.maximum(den, 1e-6), 0.0)
+    out = field[iv, iu].astype(np.float32)
+    out[~(np.isfinite(u) & np.isfinite(v))] = 0.0
+    return out
+
+
 def _noise_mm(rng_map: np.ndarray) -> float | None:
     """Robust noise of a range map (mm) from second differences along rows and columns (MAD / sqrt 6),
     which a smooth surface leaves near zero; None when too few pixels have both neighbours."""
@@ -364,8 +401,10 @@ def _sample_reference(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[np
     c00, c01, c10, c11 = img[i0, j0], img[i0, j1], img[i1, j0], img[i1, j1]
     bil = (1 - fv) * ((1 - fu) * c00 + fu * c01) + fv * ((1 - fu) * c10 + fu * c11)
     corners = np.stack([c00, c01, c10, c11])
-    with np.errstate(invalid="ignore"):
-        slope = np.nan_to_num(np.nanmax(corners, 0) - np.nanmin(corners, 0)) if len(u) else np.zeros(0)
+    fin = np.isfinite(corners)
+    hi = np.where(fin, corners, -np.inf).max(0)
+    lo = np.where(fin, corners, np.inf).min(0)
+    slope = np.where(fin.any(0), hi - lo, 0.0)
     near = img[np.rint(vv).astype(np.int64), np.rint(uu).astype(np.int64)]
     out = np.where(np.isfinite(bil), bil, near).astype(np.float32)
     out[~ok] = np.nan

@@ -198,15 +198,20 @@ def detect_board(image: np.ndarray, board: Board) -> Detection | None:
     size = (gray.shape[1], gray.shape[0])
     if isinstance(board, Checkerboard):
         pattern = (board.cols, board.rows)
+        # Search a half-size copy of large images: a failed search costs 7 s at 1600x1200 and 1 s
+        # at half size; the corners are refined at full size below, so nothing is lost.
+        scale = 2 if min(size) >= 900 else 1
+        search = cv2.resize(gray, None, fx=1 / scale, fy=1 / scale, interpolation=cv2.INTER_AREA) if scale > 1 else gray
         # The classic detector is fast (5 ms at 800x600) and, refined below, the most accurate on
         # the simulator (0.045 px RMS against 0.050 for the sector-based detector's own refinement);
         # the sector-based one finds boards it misses (blur, strong perspective).
         found, corners = cv2.findChessboardCorners(
-            gray, pattern, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK)
+            search, pattern, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK)
         if not found:
-            found, corners = cv2.findChessboardCornersSB(gray, pattern, flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
+            found, corners = cv2.findChessboardCornersSB(search, pattern, flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
         if not found or corners is None or len(corners) != board.n_corners:
             return None
+        corners = (corners.astype(np.float32) + 0.5) * scale - 0.5  # pixel centres at integers
         g = corners.reshape(board.rows, board.cols, 2)
         spacing = min(np.linalg.norm(np.diff(g, axis=0), axis=2).min(), np.linalg.norm(np.diff(g, axis=1), axis=2).min())
         half = int(np.clip(round(0.35 * spacing), 2, 12))  # window inside one square: no other corner
@@ -259,7 +264,7 @@ def canonical_corner_grid(gray: np.ndarray, grid: np.ndarray) -> np.ndarray | No
         vals = gray[mask > 0]
         return float(vals.mean()) if vals.size else np.nan
     first, nxt = square_mean(0, 0), square_mean(0, 1)
-    if not (np.isfinite(first) and np.isfinite(nxt)) or abs(first - nxt) < 5:
+    if not (np.isfinite(first) and np.isfinite(nxt)) or abs(first - nxt) < 3:
         return None  # cannot tell the colours apart: do not guess a numbering
     if first > nxt:  # first square white: the grid is turned by 180 degrees
         g = g[::-1, ::-1]

@@ -448,14 +448,15 @@ def _smooth_kernel(d, wt, todo, ry, rx, edge, order, out):
 
 
 def smooth_disparity(disparity: np.ndarray, weight: np.ndarray, radius_px: tuple[int, int],
-                     edge_px: float, order: int = 2) -> np.ndarray:
+                     edge_px: float, order: int = 2, weighted: bool = True) -> np.ndarray:
     """Edge-aware weighted local-polynomial regression of a disparity map.
 
     disparity : (H, W) float64 px, NaN where invalid.  weight : (H, W) float, confidence.
     radius_px : (rows, cols) half-window.  order : 1 fits a plane, 2 a quadric.  A plane (not a
     mean) keeps slanted surfaces unbiased where the window is cut by an edge; a quadric also keeps
-    curved ones (a sphere's sag inside the window) unbiased.  Returns (H, W) float64, NaN where the
-    input is.
+    curved ones (a sphere's sag inside the window) unbiased.  weighted : use the confidence weights
+    everywhere (else pixels whose whole window is valid get the unweighted fit, a fixed separable
+    Savitzky-Golay filter, about 4x faster).  Returns (H, W) float64, NaN where the input is.
     """
     if order not in (1, 2):
         raise ValueError(f"order must be 1 or 2, got {order}")
@@ -475,6 +476,8 @@ def smooth_disparity(disparity: np.ndarray, weight: np.ndarray, radius_px: tuple
     jump[:, :-1] |= dx
     jump[1:, :] |= dy
     jump[:-1, :] |= dy
+    if not weighted:
+        return _smooth_unweighted(d, valid, jump, np.asarray(weight, np.float64), ry, rx, edge_px, order)
     q = np.where(valid & ~jump, np.asarray(weight, np.float64), 0.0)
     v = np.where(valid, d, 0.0)
     # normal equations of the weighted fit at every pixel at once: each entry is a correlation of
@@ -483,25 +486,46 @@ def smooth_disparity(disparity: np.ndarray, weight: np.ndarray, radius_px: tuple
     uy = np.arange(-ry, ry + 1, dtype=np.float64)
     exps = _EXPS[:3] if order == 1 else _EXPS
     need = sorted({(ea[0] + eb[0], ea[1] + eb[1]) for ea in exps for eb in exps})
-    M = {ab: cv2.sepFilter2D(q, cv2.CV_64F, ux ** ab[0], uy ** ab[1], borderType=cv2.BORDER_CONSTANT)
-         for ab in need}
+    Mom = np.empty((len(need),) + d.shape)
+    for i, ab in enumerate(need):
+        cv2.sepFilter2D(q, cv2.CV_64F, ux ** ab[0], uy ** ab[1], dst=Mom[i], borderType=cv2.BORDER_CONSTANT)
     qv = q * v
-    Rv = [cv2.sepFilter2D(qv, cv2.CV_64F, ux ** e[0], uy ** e[1], borderType=cv2.BORDER_CONSTANT) for e in exps]
+    Rv = np.empty((len(exps),) + d.shape)
+    for i, e in enumerate(exps):
+        cv2.sepFilter2D(qv, cv2.CV_64F, ux ** e[0], uy ** e[1], dst=Rv[i], borderType=cv2.BORDER_CONSTANT)
     nb = len(exps)
     idx = np.array([[need.index((ea[0] + eb[0], ea[1] + eb[1])) for eb in exps] for ea in exps], np.int64)
-    _solve_kernel(np.stack([M[ab] for ab in need]), idx, np.stack(Rv), valid, d, out)
+    _solve_kernel(Mom, idx, Rv, valid, d, out)
     # where the window straddles a depth edge the fit drifts from the data: refit those pixels with
     # the edge-aware kernel, which drops neighbours of another surface
     near_jump = cv2.dilate(jump.astype(np.uint8), np.ones((2 * ry + 1, 2 * rx + 1), np.uint8)).astype(bool)
     with np.errstate(invalid="ignore"):
         todo = valid & (near_jump | (np.abs(out - d) > 0.5 * edge_px) | ~np.isfinite(out))
     if todo.any():
-        # a plane there: on a window cut by the edge a quadric extrapolates and amplifies noise
-        _smooth_kernel(d, np.asarray(weight, np.float64), todo, ry, rx, float(edge_px), 1, out)
+        # a plane on a smaller window there: on a window cut by the edge a quadric extrapolates and
+        # amplifies noise, and a surface edge calls for a shorter reach
+        _smooth_kernel(d, np.asarray(weight, np.float64), todo, ry // 2 + 1, rx // 2 + 1, float(edge_px), 1, out)
     return out
 
 
 _EXPS = ((0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2))
+
+
+def _smooth_unweighted(d, valid, jump, weight, ry, rx, edge_px, order):
+    out = np.full(d.shape, np.nan)
+    good = (valid & ~jump).astype(np.uint8)
+    full = cv2.erode(good, np.ones((2 * ry + 1, 2 * rx + 1), np.uint8), borderType=cv2.BORDER_CONSTANT,
+                     borderValue=0).astype(bool)
+    if full.any():
+        fill = np.where(valid, d, 0.0)
+        total = np.zeros(d.shape)
+        for kx, ky in _sg_terms(ry, rx, order):
+            total += cv2.sepFilter2D(fill, cv2.CV_64F, kx, ky, borderType=cv2.BORDER_CONSTANT)
+        out[full] = total[full]
+    todo = valid & ~full
+    if todo.any():
+        _smooth_kernel(d, weight, todo, ry, rx, float(edge_px), 1, out)
+    return out
 
 
 @numba.njit(cache=True)

@@ -67,6 +67,19 @@ def local_widths(c: Crossings, radius: int = 3) -> np.ndarray:
 
 
 @numba.njit(cache=True)
+def _small_median(buf, k):
+    # insertion sort of the first k values (k is small): cheaper than np.median's copy and partition
+    for i in range(1, k):
+        v = buf[i]
+        j = i - 1
+        while j >= 0 and buf[j] > v:
+            buf[j + 1] = buf[j]
+            j -= 1
+        buf[j + 1] = v
+    return buf[k // 2] if k % 2 == 1 else 0.5 * (buf[k // 2 - 1] + buf[k // 2])
+
+
+@numba.njit(cache=True)
 def _widths_kernel(x, rs, radius, out):
     buf = np.empty(2 * radius + 2)
     for y in range(rs.size - 1):
@@ -78,7 +91,7 @@ def _widths_kernel(x, rs, radius, out):
             for b in range(lo, hi):
                 buf[k] = x[b + 1] - x[b]
                 k += 1
-            out[a] = np.median(buf[:k]) if k > 0 else 0.0
+            out[a] = _small_median(buf, k) if k > 0 else 0.0
     return out
 
 
@@ -233,7 +246,8 @@ def match_rows(left: Crossings, right: Crossings, white_left: np.ndarray, white_
 
 
 def disparity_prior(left: Crossings, right: Crossings, match: np.ndarray, labels: np.ndarray | None = None,
-                    rows_radius: int = 12, cols_radius_widths: float = 4.0, min_votes: int = 3) -> np.ndarray:
+                    rows_radius: int = 12, cols_radius_widths: float = 4.0, min_votes: int = 3,
+                    widths: np.ndarray | None = None) -> np.ndarray:
     """Robust expected right column of every left crossing from its neighbours' matches.
 
     With ``labels`` (fringe curves, see :func:`fringescan.core.axis.link_fringe_curves`), the
@@ -252,7 +266,7 @@ def disparity_prior(left: Crossings, right: Crossings, match: np.ndarray, labels
     if labels is not None:
         order = np.lexsort((rows, labels))
         _curve_prior_kernel(order, np.asarray(labels, np.int64), rows, disp, left.x, rows_radius, min_votes, out)
-    widths = np.maximum(local_widths(left), 1.0)
+    widths = np.maximum(local_widths(left) if widths is None else widths, 1.0)
     return _prior_kernel(left.x, rows, left.row_start, disp, widths, rows_radius, cols_radius_widths, min_votes, out)
 
 
@@ -281,7 +295,7 @@ def _curve_prior_kernel(order, labels, rows, disp, x, rr, min_votes, out):
                     cnt += 1
                 q += 1
             if cnt >= min_votes:
-                out[a] = x[a] - np.median(buf[:cnt])
+                out[a] = x[a] - _small_median(buf, cnt)
         s = e
     return out
 
@@ -330,8 +344,8 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
     m1 = match_rows(left, right, white_left, white_right, o, rows=coarse, features=feats)
     if (m1 >= 0).sum() < 20:
         return match_rows(left, right, white_left, white_right, o, features=feats)
-    prior = disparity_prior(left, right, m1, labels, rows_radius=3 * step + 1)
-    hw = np.maximum(local_widths(left), 1.0)
+    prior = disparity_prior(left, right, m1, labels, rows_radius=3 * step + 1, widths=feats[0])
+    hw = np.maximum(feats[0], 1.0)
     ok1 = m1 >= 0
     d1 = left.x[ok1] - right.x[m1[ok1]]
     glo, ghi = np.percentile(d1, [0.5, 99.5])
@@ -344,7 +358,7 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
     hi[has] = dp[has] + window_widths * hw[has]
     m2 = match_rows(left, right, white_left, white_right, o, prior_x_right=prior, disparity_window_px=(lo, hi),
                     features=feats)
-    prior2 = disparity_prior(left, right, m2, labels, cols_radius_widths=0.75)
+    prior2 = disparity_prior(left, right, m2, labels, cols_radius_widths=0.75, widths=feats[0])
     ok = m2 >= 0
     xr = right.x[np.maximum(m2, 0)]
     bad = ok & np.isfinite(prior2) & (np.abs(xr - prior2) > 0.5 * hw)

@@ -71,11 +71,11 @@ class Rectification:
 
     def to_world(self, xyz_rect: np.ndarray) -> np.ndarray:
         """Points from the rectified left frame to the world (left camera) frame; (..., 3) -> (..., 3)."""
-        return xyz_rect @ self.R1  # R1^T applied to row vectors
+        return _rotate_rows(np.asarray(xyz_rect, np.float64), self.R1.T)
 
     def to_rect(self, xyz_world: np.ndarray) -> np.ndarray:
         """Points from the world frame to the rectified left frame; (..., 3) -> (..., 3)."""
-        return xyz_world @ self.R1.T
+        return _rotate_rows(np.asarray(xyz_world, np.float64), self.R1)
 
     def project(self, xyz_world: np.ndarray, camera: str) -> np.ndarray:
         """Rectified pixel coordinates (x, y) of world points, (..., 3) -> (..., 2) float64."""
@@ -91,12 +91,20 @@ class Rectification:
         Returns (..., 3) float64 mm; NaN where the disparity is not positive.
         """
         f = self.focal_px
-        xl = np.asarray(x_left, np.float64) - self.cx_left
-        d = xl - (np.asarray(x_right, np.float64) - self.cx_right)
+        xl, xr, yy = np.broadcast_arrays(np.asarray(x_left, np.float64), np.asarray(x_right, np.float64),
+                                         np.asarray(y, np.float64))
+        xl = xl - self.cx_left
+        d = xl - (xr - self.cx_right)
         with np.errstate(divide="ignore", invalid="ignore"):
             z = np.where(d > 0, f * self.baseline_mm / d, np.nan)
-        X = np.stack(np.broadcast_arrays(xl * z / f, (np.asarray(y, np.float64) - self.cy) * z / f, z), -1)
-        return self.to_world(X)
+        s = z / f
+        a, b = xl * s, (yy - self.cy) * s
+        # world = R1^T (a, b, z), written out: a (N, 3) @ (3, 3) product goes through BLAS threads
+        R = self.R1
+        out = np.empty(z.shape + (3,))
+        for k in range(3):
+            out[..., k] = R[0, k] * a + R[1, k] * b + R[2, k] * z
+        return out
 
     def unrectify_points(self, xy_rect: np.ndarray, camera: str) -> np.ndarray:
         """Raw (distorted) pixel coordinates of rectified pixel coordinates, (N, 2) -> (N, 2) float64."""
@@ -105,6 +113,14 @@ class Rectification:
         u = cv2.remap(mx, pts[..., 0], pts[..., 1], cv2.INTER_LINEAR, borderValue=np.nan)
         v = cv2.remap(my, pts[..., 0], pts[..., 1], cv2.INTER_LINEAR, borderValue=np.nan)
         return np.concatenate([u, v], axis=1).astype(np.float64).reshape(-1, 2)
+
+
+def _rotate_rows(X: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """``X @ M.T`` for (..., 3) points, written out (small products through BLAS are slow here)."""
+    out = np.empty(X.shape)
+    for k in range(3):
+        out[..., k] = M[k, 0] * X[..., 0] + M[k, 1] * X[..., 1] + M[k, 2] * X[..., 2]
+    return out
 
 
 def compute_rectification(rig: Rig, size: tuple[int, int] | None = None) -> Rectification:

@@ -41,7 +41,7 @@ class SuperResOptions:
     lam: float = 0.15
     alpha: float = 0.7
     radius: int = 1
-    support: float = 0.3
+    support: float = 0.15
     trend_px: float = 2.0
 
     def __post_init__(self) -> None:

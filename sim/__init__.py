@@ -78,7 +78,7 @@ def simulate(scene, out_dir, frames: int = 1, size: tuple[int, int] = (1600, 120
         from tqdm import tqdm
 
         indices = tqdm(indices, desc=f"simulate {name}", unit="frame")
-    with SessionWriter(session_dir, rig.to_rig(measured_response=measured_response), meta) as writer:
+    with renderer, SessionWriter(session_dir, rig.to_rig(measured_response=measured_response), meta) as writer:
         for i in indices:
             frame = renderer.render_frame(i)
             writer.write_frame(frame)

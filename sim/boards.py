@@ -12,6 +12,10 @@ The grey ramp: a matte wall facing the rig, lit by the projector showing one uni
 level at a time through its true response (``ProjectorModel.response``: black level + gamma),
 only inside the projector's frustum, seen by both cameras.
 
+For the live loop, ``open_sim_devices`` wires a `CalibrationScene` (the board holding random
+poses in turn, or the ramp wall) into the simulated projector and cameras of
+``fringescan.sim.devices``.
+
 ``python -m fringescan.sim.boards OUT [--views N] [--seed S] [--size W H] [--ramp]`` writes
 ``OUT/left_NNN.png``, ``OUT/right_NNN.png`` (and ``OUT/ramp/ramp_LLL_{left,right}.png``) and
 ``OUT/sim_rig.json`` (the truth), ready for ``fringescan calibrate --from OUT``.
@@ -525,14 +529,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--size", nargs=2, type=int, default=(1600, 1200), metavar=("W", "H"))
     p.add_argument("--board", default="9x6", help="inner corners COLSxROWS (default 9x6)")
+    p.add_argument("--charuco", metavar="SQUARESxSQUARES", help="a ChArUco board instead (needs --marker-mm)")
     p.add_argument("--square-mm", type=float, default=20.0)
+    p.add_argument("--marker-mm", type=float, default=None)
+    p.add_argument("--dict", default="DICT_5X5_100")
     p.add_argument("--noise", type=float, default=1.5, help="read noise, grey levels")
     p.add_argument("--ramp", action="store_true", help="also write the grey ramp into OUT/ramp")
     p.add_argument("--gamma", type=float, default=2.2, help="projector gamma for the ramp")
     args = p.parse_args(argv)
-    cols, rows = (int(x) for x in args.board.split("x"))
+    from fringescan.core.calibration import parse_board
+
+    board = parse_board(args.charuco or args.board, args.square_mm, charuco=bool(args.charuco),
+                        marker_mm=args.marker_mm, dictionary=args.dict)
     rig = SimRig.default(size=tuple(args.size), gamma=args.gamma)
-    sim = BoardSimulator(rig, Checkerboard(cols, rows, args.square_mm), ViewOptions(noise_sigma=args.noise))
+    sim = BoardSimulator(rig, board, ViewOptions(noise_sigma=args.noise))
     _, views = sim.render_views(args.views, args.seed)
     write_views(args.out, views)
     if args.ramp:

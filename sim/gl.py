@@ -25,4 +25,6 @@ def context():
                 raise RuntimeError(
                     "cannot create an offscreen OpenGL 4.3 context through EGL "
                     f"({exc}); the simulator needs Mesa's EGL (libegl1, libgl1-mesa-dri)") from exc
+            # release GL objects (framebuffers of hundreds of MB) when their Python objects go
+            _CTX.gc_mode = "auto"
         return _CTX

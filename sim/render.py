@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass, field
+from typing import Self
 
 import cv2
 import moderngl
@@ -113,6 +114,13 @@ uniform float r2_max;     // beyond the image's corners the polynomial is held (
 uniform vec2 image_size;
 uniform vec2 depth_ab;
 out vec3 v_world; out vec3 v_normal; out vec2 v_uv;
+#ifdef SHADE
+uniform mat3 Rp; uniform vec3 Tp; uniform mat3 Kp; uniform vec3 proj_centre; uniform vec3 cam_centre;
+uniform float ref_dist; uniform float shadow_texel_px;   // projector pixels per shadow texel
+out vec3 v_q;      // Kp (Rp X + Tp): projector pixel coordinates times depth (linear in X)
+out float v_irr;   // cos(incidence) (d_ref / d)^2: smooth, interpolated across the small triangles
+out float v_zref;  // projector depth minus the shadow bias
+#endif
 void main() {
     vec3 Xc = Rc * in_pos + Tc;
     float z = Xc.z;
@@ -129,54 +137,58 @@ void main() {
     vec2 ndc = 2.0 * (p.xy + 0.5) / image_size - 1.0;
     gl_Position = vec4(ndc * z, depth_ab.x * z + depth_ab.y, z);
     v_world = in_pos; v_normal = in_normal; v_uv = in_uv;
+#ifdef SHADE
+    vec3 n = normalize(in_normal);
+    if (dot(n, cam_centre - in_pos) < 0.0) n = -n;   // the side the camera sees
+    vec3 Xp = Rp * in_pos + Tp;
+    v_q = Kp * Xp;
+    vec3 L = proj_centre - in_pos;
+    float d = length(L);
+    float cosi = dot(n, L / d);
+    v_irr = cosi * (ref_dist / d) * (ref_dist / d);
+    float c = max(cosi, 0.05);
+    float texel_mm = Xp.z * shadow_texel_px / Kp[0][0];
+    v_zref = Xp.z - (0.05 + 1.5 * texel_mm * sqrt(max(1.0 - c * c, 0.0)) / c);
+#endif
 }
 """
 
 _FRAG_SHADE = """
 in vec3 v_world; in vec3 v_normal; in vec2 v_uv;
-uniform mat3 Rp; uniform vec3 Tp; uniform mat3 Kp; uniform vec2 proj_size; uniform vec3 proj_centre;
-uniform vec3 cam_centre; uniform float ref_dist; uniform float ambient; uniform int profile_1d;
-uniform vec2 depth_ab;
+in vec3 v_q; in float v_irr; in float v_zref;
+uniform vec2 proj_size; uniform int profile_1d; uniform float ambient; uniform vec2 depth_ab;
 uniform sampler2DShadow shadow_map;   // projector depth, compared with 2x2 bilinear filtering (PCF)
 uniform sampler2D albedo;
 uniform sampler2D patterns;           // emitted light: NPAT channels (pos, neg, white)
 layout(location = 0) out vec4 out0;
-#if NPAT > 1
+#if NPAT > 1 && !defined(PACKED)
 layout(location = 1) out vec4 out1;
 layout(location = 2) out vec4 out2;
 #endif
 void main() {
-    vec3 X = v_world;
-    vec3 n = normalize(v_normal);
-    if (dot(n, cam_centre - X) < 0.0) n = -n;   // the side the camera sees
-    vec3 Xp = Rp * X + Tp;
-    vec3 q = Kp * Xp;
-    vec2 xp = q.xy / q.z;
-    vec3 L = proj_centre - X;
-    float d = length(L);
-    float cosi = max(dot(n, L / d), 0.0);
+    vec2 xp = v_q.xy / v_q.z;   // exact per pixel: projective texturing
     float lit = 0.0;
-    if (Xp.z > 0.0 && cosi > 0.0 && xp.x > -0.5 && xp.y > -0.5
+    if (v_q.z > 0.0 && v_irr > 0.0 && xp.x > -0.5 && xp.y > -0.5
             && xp.x < proj_size.x - 0.5 && xp.y < proj_size.y - 0.5) {
-        float scale = float(textureSize(shadow_map, 0).x) / proj_size.x;
-        // depth slack: half a shadow texel's worth of slope, plus a little
-        float texel_mm = Xp.z / (Kp[0][0] * scale);
-        float tan_i = sqrt(max(1.0 - cosi * cosi, 0.0)) / max(cosi, 0.05);
-        float zr = Xp.z - (0.05 + 1.5 * texel_mm * tan_i);
-        float ref = 0.5 * (depth_ab.x + depth_ab.y / zr) + 0.5;   // window depth of zr
+        float ref = 0.5 * (depth_ab.x + depth_ab.y / v_zref) + 0.5;   // window depth of v_zref
         lit = texture(shadow_map, vec3((xp + 0.5) / proj_size, ref));
     }
-    float irr = lit * cosi * (ref_dist / d) * (ref_dist / d);
+    float irr = lit * max(v_irr, 0.0);
     vec3 alb = texture(albedo, vec2(v_uv.x, 1.0 - v_uv.y)).rgb;
 #ifndef COLOR
     alb = vec3(dot(alb, vec3(0.299, 0.587, 0.114)));
 #endif
     vec2 pt = vec2((xp.x + 0.5) / proj_size.x, profile_1d == 1 ? 0.5 : (xp.y + 0.5) / proj_size.y);
     vec4 e = texture(patterns, pt);
+#ifdef PACKED
+    // grey, three patterns: one RGBA target holds pos, neg, white
+    out0 = vec4(alb.r * (ambient + irr * e.rgb), 1.0);
+#else
     out0 = vec4(alb * (ambient + irr * e.r), 1.0);
 #if NPAT > 1
     out1 = vec4(alb * (ambient + irr * e.g), 1.0);
     out2 = vec4(alb * (ambient + irr * e.b), 1.0);
+#endif
 #endif
 }
 """
@@ -291,9 +303,11 @@ class Renderer:
         self.ctx = context()
         self.ctx.disable(moderngl.CULL_FACE | moderngl.BLEND)  # both sides of every triangle, no blending
         self._rng = np.random.default_rng([self.options.seed, 0x5EED])
-        npat_defs = {1: "#version 430\n#define NPAT 1\n", 3: "#version 430\n#define NPAT 3\n"}
+        packed = "" if self.options.color else "#define PACKED\n"
+        npat_defs = {1: "#version 430\n#define NPAT 1\n", 3: "#version 430\n#define NPAT 3\n" + packed}
         color = "#define COLOR\n" if self.options.color else ""
-        self._shade = {k: self.ctx.program(vertex_shader=_VERT_CAMERA, fragment_shader=h + color + _FRAG_SHADE)
+        self._shade = {k: self.ctx.program(vertex_shader=_VERT_CAMERA.replace("#version 430", "#version 430\n#define SHADE"),
+                                           fragment_shader=h + color + _FRAG_SHADE)
                        for k, h in npat_defs.items()}
         self._cam_id = self.ctx.program(vertex_shader=_VERT_CAMERA, fragment_shader=_FRAG_ID)
         self._proj_depth = self.ctx.program(vertex_shader=_VERT_PROJ, fragment_shader=_FRAG_PROJ_DEPTH)
@@ -317,6 +331,8 @@ class Renderer:
         tex = np.ascontiguousarray(mesh0.texture)
         self._albedo = self.ctx.texture((tex.shape[1], tex.shape[0]), 3, tex.tobytes())
         self._albedo.build_mipmaps()
+        # bilinear within the nearest mip level: half the texel reads of trilinear, no aliasing
+        self._albedo.filter = (moderngl.LINEAR_MIPMAP_NEAREST, moderngl.LINEAR)
         self._albedo.repeat_x = self._albedo.repeat_y = False
         self._nverts, self._nfaces = len(mesh0.vertices), len(mesh0.faces)
         self._vbo = self.ctx.buffer(reserve=self._nverts * 32)
@@ -330,6 +346,35 @@ class Renderer:
         self._ring = None
         self._truth_cache = None
         self._targets = {name: self._make_target(name) for name in CAMERAS}
+
+    def release(self) -> None:
+        """Free the GL objects now (they are also freed when the renderer is garbage collected)."""
+        objs = [self._shadow_tex, self._shadow_fbo, self._albedo, self._vbo, self._ibo, *self._vaos.values()]
+        objs += [t for t, *_ in self._image_cache.values()] + list(self._profiles.values())
+        if self._proj_id_tex is not None:
+            objs += [self._proj_id_tex, self._proj_id_fbo.depth_attachment, self._proj_id_fbo]
+            self._proj_id_tex = None
+        for tgt in self._targets.values():
+            for ms_fbo, fin_fbo in tgt.fbo.values():
+                for fbo in (ms_fbo, fin_fbo):
+                    if fbo is not None:
+                        objs += [*fbo.color_attachments, fbo.depth_attachment, fbo]
+            if tgt.id_fbo is not None:
+                objs += [*tgt.id_fbo.color_attachments, tgt.id_fbo.depth_attachment, tgt.id_fbo]
+            tgt.fbo.clear()
+            tgt.id_fbo = None
+        for o in objs:
+            if o is not None:
+                o.release()
+        self._vaos.clear()
+        self._image_cache.clear()
+        self._profiles.clear()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.release()
 
     # ---- set-up -------------------------------------------------------------------------------
     def _make_target(self, name: str) -> _CameraTarget:
@@ -345,17 +390,23 @@ class Renderer:
         r2 = float(np.max(np.sum(rays ** 2, 1)))
         return _CameraTarget(name, cam, R, T, d12, 1.3 * r2 + 1e-6, rays)
 
+    def _layout(self, npat: int) -> tuple[int, int]:
+        """(colour targets, components each): grey triplets go packed into one RGBA target."""
+        if self.options.color:
+            return npat, 3
+        return (1, 4) if npat == 3 else (1, 1)
+
     def _fbos(self, tgt: _CameraTarget, npat: int):
         if npat not in tgt.fbo:
-            comps = 3 if self.options.color else 1
+            ntgt, comps = self._layout(npat)
             size = tgt.cam.size
             samples = int(self.options.msaa_samples)
             if samples > 1:
-                ms = [self.ctx.renderbuffer(size, comps, samples=samples, dtype="f4") for _ in range(npat)]
+                ms = [self.ctx.renderbuffer(size, comps, samples=samples, dtype="f4") for _ in range(ntgt)]
                 ms_fbo = self.ctx.framebuffer(ms, self.ctx.depth_renderbuffer(size, samples=samples))
             else:
                 ms_fbo = None
-            fin = [self.ctx.renderbuffer(size, comps, dtype="f4") for _ in range(npat)]
+            fin = [self.ctx.renderbuffer(size, comps, dtype="f4") for _ in range(ntgt)]
             fin_fbo = self.ctx.framebuffer(fin, self.ctx.depth_renderbuffer(size) if ms_fbo is None else None)
             tgt.fbo[npat] = (ms_fbo, fin_fbo)
         return tgt.fbo[npat]
@@ -554,10 +605,10 @@ class Renderer:
         self._set_proj_uniforms(prog)
         prog["proj_centre"].write(_vec(p.centre))
         for key, value in (("ref_dist", float(p.reference_distance_mm)), ("ambient", float(self.options.ambient)),
+                           ("shadow_texel_px", 1.0 / float(self.options.shadow_scale)),
                            ("profile_1d", int(profile_1d)), ("shadow_map", 0), ("albedo", 1), ("patterns", 2)):
             if key in prog:  # a uniform the compiler found unused is not there
                 prog[key].value = value
-        comps = 3 if self.options.color else 1
         result = {}
         for name, tgt in self._targets.items():
             ms_fbo, fin_fbo = self._fbos(tgt, npat)
@@ -574,11 +625,16 @@ class Renderer:
             w, h = tgt.cam.size
             if ms_fbo is not None:
                 self.ctx.copy_framebuffer(fin_fbo, ms_fbo)  # resolve: average the coverage samples
-            imgs = []
-            for k in range(npat):
-                raw = fin_fbo.read(components=comps, attachment=k, dtype="f4")
-                imgs.append(np.frombuffer(raw, np.float32).reshape((h, w, comps) if comps == 3 else (h, w)))
-            result[name] = np.stack(imgs)
+            _, comps = self._layout(npat)
+            if not self.options.color and npat == 3:
+                raw = np.frombuffer(fin_fbo.read(components=4, dtype="f4"), np.float32).reshape(h, w, 4)
+                result[name] = np.ascontiguousarray(np.moveaxis(raw[..., :3], 2, 0))
+            else:
+                imgs = []
+                for k in range(npat):
+                    raw = fin_fbo.read(components=comps, attachment=k, dtype="f4")
+                    imgs.append(np.frombuffer(raw, np.float32).reshape((h, w, comps) if comps == 3 else (h, w)))
+                result[name] = np.stack(imgs)
         return result
 
     def _to_camera(self, radiance: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:

@@ -280,3 +280,14 @@ def test_rgb_and_16_bit_images_detect_like_gray(small_rig):
     for img in (np.repeat(gray[..., None], 3, axis=2), gray.astype(np.uint16) * 257):
         det = detect_board(img, board)
         assert det is not None and np.linalg.norm(det.corners - truth, axis=1).max() < 0.4
+
+
+@pytest.mark.parametrize("blur_px", [1.0, 2.0])
+def test_detection_under_defocus(small_rig, blur_px):
+    """Defocus (Gaussian blur) blurs the corners symmetrically: found, and no more than 0.3 px off."""
+    board = Checkerboard(9, 6, 20.0)
+    sim = BoardSimulator(small_rig, board, ViewOptions(blur_sigma_px=blur_px))
+    for i, pose in enumerate(sim.random_poses(3, 4)):
+        det = detect_board(sim.render("left", pose, i), board)
+        assert det is not None
+        assert np.linalg.norm(det.corners - sim.project_points("left", pose, det.object_points), axis=1).max() < 0.3

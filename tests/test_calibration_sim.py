@@ -238,3 +238,13 @@ def test_calibrated_rig_reconstructs_like_the_true_rig(tmp_path):
     print("mean distance to truth (raw, rigidly aligned), mm:", scores)
     assert scores["calibrated"][1] <= 1.10 * scores["true"][1]
     assert scores["calibrated"][0] < 1.0  # before alignment: the frame offset, well under a millimetre
+
+
+def test_sim_boards_script_writes_views_ramp_and_truth(tmp_path):
+    from fringescan.sim.boards import main
+
+    assert main([str(tmp_path), "--views", "2", "--size", "400", "300", "--ramp", "--seed", "1"]) == 0
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert names == ["left_000.png", "left_001.png", "ramp", "right_000.png", "right_001.png", "sim_rig.json"]
+    assert len(list((tmp_path / "ramp").glob("ramp_*_left.png"))) == 17
+    assert SimRig.from_json(json.loads((tmp_path / "sim_rig.json").read_text())).left.size == (400, 300)

@@ -33,7 +33,7 @@ def run(args) -> None:
             r = Renderer(rig, scene, RenderOptions(seed=args.seed, msaa_samples=msaa))
             r.render_frame(0)  # warm-up: shader compile, uploads, profiles
             t1, _ = _clock()
-            gl_w = gl_c = cam_w = cam_c = tot_w = tot_c = 0.0
+            gl_w = gl_c = cam_w = cam_c = 0.0
             for i in range(1, frames + 1):
                 a = _clock()
                 lin = r._render(float(i), r._profiles[("frame",)], 3, 1)
@@ -46,21 +46,18 @@ def run(args) -> None:
                 gl_c += b[1] - a[1]
                 cam_w += c[0] - b[0]
                 cam_c += c[1] - b[1]
-                tot_w += c[0] - a[0]
-                tot_c += c[1] - a[1]
             n = frames
-            print(f"  {scene_name:12s} msaa {msaa}: frame {1e3 * tot_w / n:7.1f} ms wall ({1e3 * tot_c / n:7.1f} ms CPU)"
-                  f" = GL {1e3 * gl_w / n:6.1f} ms ({1e3 * gl_c / n:6.1f} CPU) + camera {1e3 * cam_w / n:6.1f} ms"
-                  f" ({1e3 * cam_c / n:6.1f} CPU); set-up {1e3 * (t1 - t0):.0f} ms", flush=True)
+            # the whole frame as a session writer gets it (camera part on two threads, mesh update)
+            a = _clock()
+            for i in range(1, frames + 1):
+                r.render_frame(i + 100)
+            b = _clock()
+            print(f"  {scene_name:12s} msaa {msaa}: render_frame {1e3 * (b[0] - a[0]) / n:7.1f} ms wall "
+                  f"({1e3 * (b[1] - a[1]) / n:7.1f} ms CPU); split: GL {1e3 * gl_w / n:6.1f} ms "
+                  f"({1e3 * gl_c / n:6.1f} CPU) + camera {1e3 * cam_w / n:6.1f} ms ({1e3 * cam_c / n:6.1f} CPU, "
+                  f"one thread); set-up {1e3 * (t1 - t0):.0f} ms", flush=True)
         a = _clock()
         r.truth_maps(1.0)
         b = _clock()
         print(f"  {scene_name:12s} truth maps (depth + phase, both cameras): {1e3 * (b[0] - a[0]):.0f} ms wall "
               f"({1e3 * (b[1] - a[1]):.0f} ms CPU)", flush=True)
-        # full frame as a session writer would get it (includes the moving scene's mesh update)
-        a = _clock()
-        for i in range(1, frames + 1):
-            r.render_frame(i + 100)
-        b = _clock()
-        print(f"  {scene_name:12s} render_frame (msaa 0, incl. mesh update): {1e3 * (b[0] - a[0]) / frames:.0f} ms wall "
-              f"({1e3 * (b[1] - a[1]) / frames:.0f} ms CPU)", flush=True)

@@ -48,7 +48,6 @@ def sgbm_points(result, frame, rig, num_disp_px: int | None = None) -> tuple[np.
     R8 = np.clip(gray(R) / max(1.0, float(gray(R).max())) * 255, 0, 255).astype(np.uint8)
     disp = result.disparity["left"]
     ok = np.isfinite(disp)
-    off = rect.cx_left - rect.cx_right
     # search range from our own disparities (SGBM gets the same prior knowledge of depth)
     dmin = int(np.floor(np.nanpercentile(disp[ok], 0.5))) - 16
     dmax = int(np.ceil(np.nanpercentile(disp[ok], 99.5))) + 16
@@ -63,7 +62,6 @@ def sgbm_points(result, frame, rig, num_disp_px: int | None = None) -> tuple[np.
     valid = (d > dmin) & ok
     ys, xs = np.nonzero(valid)
     pts = rect.triangulate(xs.astype(float), xs - d[valid].astype(float), ys.astype(float))
-    del off
     return pts[np.all(np.isfinite(pts), axis=1)], ms
 
 
@@ -72,8 +70,7 @@ def run(args: argparse.Namespace) -> None:
 
     from fringescan.reconstruction import reconstruct_frame
     from fringescan.session import SessionReader
-    from fringescan.sim.metrics import (completeness, score_against_truth, score_distances,
-                                        visible_lit_truth_points)
+    from fringescan.sim.metrics import completeness, score_against_truth, visible_lit_truth_points
     from fringescan.sim.truth import Truth
 
     size = tuple(args.size)
@@ -107,8 +104,7 @@ def run(args: argparse.Namespace) -> None:
                 sg_score, sg_extras = score_against_truth(sg_pts, truth, index)
                 sg_comp = completeness(sg_pts, surf)
                 print(f"[{name}] frame {index}: sparse {len(res.sparse)}, dense {len(res.cloud)} "
-                      f"(ratio {res.dense_to_sparse_ratio:.1f}), ROI {res.timings_ms and ''}"
-                      f"simulated in {sim_s:.1f} s")
+                      f"(dense/sparse {res.dense_to_sparse_ratio:.1f}); simulated in {sim_s:.1f} s")
                 print(f"  ours  : {score.line()}  signed {score.signed_mean:+.4f}  completeness "
                       f"{100 * comp:.2f}%  {res.timings_ms['total']:.0f} ms  peak numpy mem {peak / 2**20:.0f} MiB")
                 print(f"  sparse: {sparse_score.line()}")
@@ -124,4 +120,3 @@ def run(args: argparse.Namespace) -> None:
             print(f"  [{name}] median ms per stage: " + " ".join(f"{k}={v:.1f}" for k, v in med.items()))
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"peak RSS of this process {rss:.0f} MiB")
-    del score_distances

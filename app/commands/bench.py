@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 import importlib
 
-AREAS = ("render", "spatial", "live", "spacetime")
+AREAS = ("render", "spatial", "calibration", "live", "spacetime")
 
 
 def add_parser(p: argparse.ArgumentParser) -> None:

@@ -148,11 +148,16 @@ def _live(args, board, options):
     live = cal.LiveCalibrator(projector, cameras, board, cal.LiveOptions(views=args.views),
                               on_update=lambda images, state: viewer.log_calibration_update(rec, images, state))
     response = None
+    from fringescan.drivers.base import DeviceError
+
     try:
-        projector.start()
-        for cam in cameras.values():
-            cam.start()
-        live.collect()
+        _start(projector, "projector")
+        for name, cam in cameras.items():
+            _start(cam, f"{name} camera")
+        try:
+            live.collect()
+        except (DeviceError, TimeoutError) as exc:
+            raise OSError(f"capture stopped: {exc}") from exc
         if args.measure_response:
             if scene is not None:
                 scene.mode = "ramp"  # sim: the operator now faces the wall
@@ -180,6 +185,14 @@ def _live(args, board, options):
     finally:
         viewer.close_recording(rec)
     return rig, result.report, response
+
+
+def _start(device, what: str) -> None:
+    """Start a device; any failure becomes one clear error naming it (no driver traceback)."""
+    try:
+        device.start()
+    except Exception as exc:  # drivers raise their toolkit's own types (pyglet, harvesters, cv2)
+        raise OSError(f"cannot start the {what}: {type(exc).__name__}: {exc}") from exc
 
 
 def _open_devices(args, board):

@@ -69,9 +69,13 @@ def run(args: argparse.Namespace) -> int:
         write_ply(out / f"cloud_{index:06d}.ply", cloud)
         t = result.timings_ms
         stages = " ".join(f"{k}={v:.0f}" for k, v in t.items() if k != "total")
+        axis = ""
+        if result.axis is not None:
+            d = result.axis.direction
+            axis = f"; projector axis ({d[0]:+.4f}, {d[1]:+.4f}, {d[2]:+.4f}) from {result.axis.n_planes} planes"
         tqdm.write(f"frame {index:06d}: {len(result.sparse)} sparse, {len(result.cloud)} dense"
                    f"{f', {len(cloud)} fused' if fuser is not None else ''} points; "
-                   f"{t.get('total', 0):.0f} ms ({stages})")
+                   f"{t.get('total', 0):.0f} ms ({stages}){axis}")
         if args.mesh and "left" in result.maps:
             m = result.maps["left"]
             mesh = grid_mesh(m.xyz, m.valid, m.texture)
