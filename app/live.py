@@ -265,6 +265,108 @@ def default_reconstruct():
     return reconstruct_frame
 
 
+@dataclass(frozen=True, eq=False)
+class RemoteResult:
+    """What a reconstruction process sends back: the parts of a FrameResult the live pipeline uses
+    (the dense maps stay in the process: at 1600x1200 they would cost ~60 MB of pickling a frame),
+    and the space-time fused cloud where the process fuses."""
+
+    index: int
+    cloud: object
+    sparse: np.ndarray
+    timings_ms: dict
+    warnings: list
+    fused: object = None
+
+
+def _reconstruction_process(conn, rig, fuse_window: int) -> None:
+    """Child process: reconstruct (and fuse) frames received on ``conn`` until None arrives."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
+    from fringescan.reconstruction import reconstruct_frame
+
+    fuser = None
+    if fuse_window:
+        from fringescan.spacetime import TemporalFuser
+
+        fuser = TemporalFuser(rig, window=fuse_window)
+    while True:
+        try:
+            frame = conn.recv()
+        except EOFError:
+            return
+        if frame is None:
+            return
+        try:
+            result = reconstruct_frame(rig, frame)
+            fused = fuser.push(result) if fuser is not None else None
+            conn.send(RemoteResult(result.index, result.cloud, np.asarray(result.sparse), dict(result.timings_ms),
+                                   list(result.warnings), fused))
+        except Exception as exc:  # sent back and reported by the worker thread, never lost
+            conn.send(exc)
+
+
+class ProcessReconstructor:
+    """``reconstruct(rig, frame)`` run in a child process (spawned, so no GL context or thread is
+    forked). The worker thread only waits on a pipe, so a capture loop that holds the GIL (the
+    simulator renders with it held) cannot starve the reconstruction, and an in-progress frame can
+    be abandoned at shutdown by ending the process.
+
+    fuse_window : > 0 to run the space-time `TemporalFuser` in the process as well (its state
+    stays there; results carry ``fused``).
+    """
+
+    fuses = property(lambda self: self.fuse_window > 0)
+
+    def __init__(self, rig, *, fuse_window: int = 0) -> None:
+        import multiprocessing as mp
+
+        self.rig = rig
+        self.fuse_window = int(fuse_window)
+        self._mp = mp.get_context("spawn")
+        self._start()
+
+    def _start(self) -> None:
+        self._conn, child = self._mp.Pipe()
+        self._proc = self._mp.Process(target=_reconstruction_process, args=(child, self.rig, self.fuse_window),
+                                      name="fringescan-reconstruction", daemon=True)
+        self._proc.start()
+        child.close()
+
+    def __call__(self, rig, frame) -> RemoteResult:
+        if not self._proc.is_alive():
+            code = self._proc.exitcode
+            self._start()  # one frame lost to a crash, not the whole scan
+            raise RuntimeError(f"the reconstruction process had died (exit code {code}); restarted it")
+        self._conn.send(frame)
+        try:
+            out = self._conn.recv()
+        except (EOFError, OSError):
+            raise RuntimeError(f"the reconstruction process ended while reconstructing frame {frame.index} "
+                               f"(exit code {self._proc.exitcode})") from None
+        if isinstance(out, Exception):
+            raise out
+        return out
+
+    def abort(self) -> None:
+        """End the process now (shutdown gave up on the frame in progress)."""
+        if self._proc.is_alive():
+            self._proc.terminate()
+        self._proc.join(timeout=1.0)
+
+    def close(self, *, timeout_s: float = 1.0) -> None:
+        try:
+            if self._proc.is_alive():
+                self._conn.send(None)
+                self._proc.join(timeout=timeout_s)
+        except (OSError, BrokenPipeError):
+            pass
+        if self._proc.is_alive():
+            self.abort()
+        self._conn.close()
+
+
 class LatencyTracker:
     """End-to-end latency samples (white grabbed -> cloud logged), ms."""
 
@@ -324,7 +426,10 @@ class ReconstructionWorker:
         queued_ms = (time.monotonic_ns() - item.white_grabbed_ns) / 1e6
         try:
             result = self.reconstruct(self.rig, item.frame)
-            fused = self.fuser.push(result) if self.fuser is not None else None
+            if self.fuser is not None:
+                fused = self.fuser.push(result)
+            else:  # a ProcessReconstructor fuses in its process
+                fused = getattr(result, "fused", None)
         except Exception as exc:  # contract: reconstruct never raises; a bug must still not kill the scan
             self.counters.reconstruct_errors += 1
             msg = f"frame {item.frame.index}: reconstruction failed: {type(exc).__name__}: {exc}"
@@ -365,10 +470,16 @@ class ReconstructionWorker:
             self._abandoned.set()
             if self._busy:
                 self.counters.unfinished_at_stop += 1
-            log.warning("reconstruction thread did not stop in time (a frame still in progress): "
+            abort = getattr(self.reconstruct, "abort", None)
+            if abort is not None:  # a process: end the frame in progress now
+                abort()
+                self._thread.join(timeout=0.5)
+            log.warning("reconstruction did not stop in time (a frame still in progress): "
                         "its result is discarded")
-            return False
-        return True
+        close = getattr(self.reconstruct, "close", None)
+        if close is not None:
+            close(timeout_s=max(deadline - time.monotonic(), 0.1))
+        return not self._thread.is_alive()
 
 
 # ------------------------------------------------------------------ recording

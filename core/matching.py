@@ -14,9 +14,10 @@ import numpy as np
 
 from .fringes import Crossings
 
-# sample offsets across and along the fringe for the texture descriptor, in local half-periods / rows
-_OFFSETS_X = np.array([-1.0, -0.5, 0.0, 0.5, 1.0], np.float32)
-_OFFSETS_Y = np.array([-2.0, 0.0, 2.0], np.float32)
+# sample offsets across the fringe (local half-periods) and along it (rows) for the texture
+# descriptor: wide enough that smooth texture still tells a fringe from its neighbour one period away
+_OFFSETS_X = np.array([-4.0, -2.0, -1.0, -0.5, 0.0, 0.5, 1.0, 2.0, 4.0], np.float32)
+_OFFSETS_Y = np.array([-6.0, 0.0, 6.0], np.float32)
 
 
 @dataclass(frozen=True)

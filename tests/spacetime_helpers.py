@@ -9,7 +9,7 @@ from fringescan.core.records import PointCloud
 from fringescan.core.rig import CameraModel, Rig
 from fringescan.core.temporal import SyntheticCamera, SyntheticFace, synthetic_frame
 
-SIZE = (200, 150)
+SIZE = (160, 120)
 FOCAL_PX = 1200.0
 
 

@@ -1,0 +1,115 @@
+"""TemporalFuser on synthetic organised maps with exact truth (mm): denoising, robustness, filling."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fringescan.core.records import PointCloud
+from fringescan.core.temporal import SyntheticFace, surface_distance, synthetic_frame
+from fringescan.spacetime import TemporalFuser, TemporalOptions
+
+from spacetime_helpers import frames, pair, result_of, rig_for, static_face
+
+
+def rms(d):
+    return float(np.sqrt(np.mean(np.square(d))))
+
+
+@pytest.mark.parametrize("toe_deg,seed,noise_mm", [(14.7, 0, 0.2), (12.0, 7, 0.12)])
+def test_static_scene_k3_noise_below_07_of_spatial(toe_deg, seed, noise_mm):
+    cams = pair(toe_deg)
+    face = static_face()
+    fuser = TemporalFuser(rig_for(cams), window=3)
+    for fr in frames(face, cams, 3, noise_mm=noise_mm, seed=seed):
+        res = result_of(fr)
+        out = fuser.push(res)
+    assert fuser.last.fused and fuser.last.frames_used == 3
+    spatial = rms(surface_distance(face, res.cloud.points, fr.t))
+    fused = rms(surface_distance(face, out.points, fr.t))
+    assert fused <= 0.7 * spatial, (fused, spatial)
+    # both cameras present, on a grid twice as fine
+    assert set(fuser.last.maps) == {"left", "right"}
+    assert fuser.last.maps["left"].valid.shape[0] > fr.maps["left"].valid[30:90].shape[0]
+    assert set(np.unique(out.source)) == {0, 1}
+
+
+def test_outlier_frame_and_blank_frame_do_not_spoil_later_frames():
+    cams = pair()
+    face = SyntheticFace(yaw_deg_per_frame=1.0, expression_mm=0.5)
+    fuser = TemporalFuser(rig_for(cams), window=3)
+    reports = []
+    for i in range(5):
+        fr = synthetic_frame(face, cams, i, noise_mm=0.15, seed=3,
+                             outlier_fraction=0.2 if i == 1 else 0.0, blank=(i == 2))
+        res = result_of(fr)
+        out = fuser.push(res)
+        reports.append(fuser.last)
+        if i == 1:   # 20% outliers 3..25 mm: the spatial cloud is ruined, the fused one is not
+            assert rms(surface_distance(face, res.cloud.points, fr.t)) > 2.0
+            assert np.percentile(surface_distance(face, out.points, fr.t), 99) < 1.0
+        elif i == 2:  # blank: passed through, flagged, window kept
+            assert len(out) == 0 and not reports[-1].fused
+            assert any("no valid dense point" in w for w in reports[-1].warnings)
+            assert len(fuser) == 2
+        else:
+            spatial = rms(surface_distance(face, res.cloud.points, fr.t))
+            fused = rms(surface_distance(face, out.points, fr.t))
+            assert fused <= spatial, (i, fused, spatial)
+    assert reports[3].frames_used == 3       # frames 1 and 0 still in the window after the blank
+
+
+def test_large_motion_drops_history_and_stays_at_spatial_quality():
+    cams = pair()
+    face = static_face()
+    fuser = TemporalFuser(rig_for(cams), window=3)
+    for fr in frames(face, cams, 2, noise_mm=0.15, seed=2):
+        fuser.push(result_of(fr))
+    jumped = SyntheticFace(yaw_deg_per_frame=0, pitch_deg_per_frame=0, shift_mm_per_frame=(0, 0, 0),
+                           expression_mm=0, offset_mm=(90.0 + 25.0, 12.0))
+    fr = synthetic_frame(jumped, cams, 2, noise_mm=0.15, seed=2)
+    res = result_of(fr)
+    out = fuser.push(res)
+    assert any("dropped" in w for w in fuser.last.warnings), fuser.last.warnings
+    assert fuser.last.frames_used == 1
+    assert rms(surface_distance(jumped, out.points, fr.t)) <= rms(surface_distance(jumped, res.cloud.points, fr.t))
+
+
+def test_hole_of_the_newest_frame_is_filled_from_earlier_frames():
+    cams = pair()
+    face = static_face()
+    fuser = TemporalFuser(rig_for(cams), window=3)
+    for i in range(3):
+        fr = synthetic_frame(face, cams, i, noise_mm=0.15, seed=4, hole_count=5 if i == 2 else 0)
+        fuser.push(result_of(fr))
+    full = synthetic_frame(face, cams, 2, noise_mm=0.15, seed=4).maps["left"].valid
+    hole = full & ~fr.maps["left"].valid
+    assert hole.sum() > 200
+    hr = fuser.last.maps["left"]
+    # HR pixel of each hole pixel: the fused map's grid is `scale` times finer, offset by the crop box
+    vs, us = np.nonzero(full)
+    v0, u0 = max(vs.min() - 2, 0), max(us.min() - 2, 0)
+    s = fuser.options.superres.scale
+    hv, hu = np.nonzero(hole)
+    i = np.clip(np.rint((hv - v0 + 0.5) * s - 0.5).astype(int), 0, hr.valid.shape[0] - 1)
+    j = np.clip(np.rint((hu - u0 + 0.5) * s - 0.5).astype(int), 0, hr.valid.shape[1] - 1)
+    assert hr.valid[i, j].mean() > 0.95
+    d = surface_distance(face, hr.xyz[i, j][hr.valid[i, j]], fr.t)
+    assert rms(d) < 0.2
+
+
+def test_push_never_raises_on_bad_results_and_validates_construction():
+    cams = pair()
+    fuser = TemporalFuser(rig_for(cams), window=2)
+    empty = PointCloud.empty()
+
+    class NoMaps:
+        index, cloud, maps = 5, empty, None
+
+    assert len(fuser.push(NoMaps())) == 0
+    assert "no maps" in fuser.last.warnings[0]
+    with pytest.raises(ValueError, match="window"):
+        TemporalFuser(rig_for(cams), window=0)
+    with pytest.raises(ValueError, match="rig"):
+        TemporalFuser("rig.json", window=3)
+    with pytest.raises(ValueError, match="min_agreement"):
+        TemporalOptions(min_agreement=2.0)
