@@ -13,6 +13,7 @@ Example (every key optional; these are the defaults)::
     shutdown_timeout_s = 2.0
     min_white_gain = 0.05      # white must be this much brighter than the fringe mean
     max_pos_neg_correlation = -0.2
+    worker = "process"         # reconstruction in a child process, or "thread"
 
     [projector]                # genicam / v4l2 backends: the window on the projector's monitor
     backend = "pyglet"         # pyglet | glfw
@@ -55,8 +56,11 @@ class CaptureConfig:
     shutdown_timeout_s: float = 2.0
     min_white_gain: float = 0.05
     max_pos_neg_correlation: float = -0.2
+    worker: str = "process"      # reconstruction in a child "process" or on a "thread"
 
     def __post_init__(self) -> None:
+        if self.worker not in ("process", "thread"):
+            raise ValueError(f"capture.worker must be 'process' or 'thread', got {self.worker!r}")
         _positive(self, "grab_timeout_s", "shutdown_timeout_s")
         if self.settle_s < 0:
             raise ValueError(f"capture.settle_s must be >= 0, got {self.settle_s}")
@@ -117,6 +121,8 @@ class SimConfig:
     transfer_s: float = 0.004
     drop_rate: float = 0.0
     stall_after_images: int = 0  # > 0: the right camera stops answering after that many images
+    trigger: str = "software"    # "hardware": the cameras expose on the projector's sync output
+    trigger_delay_s: float = 0.02  # hardware: the cameras' trigger delay after the sync pulse
     scene_rate_hz: float = 20.0  # scene frames (mesh_at t) per simulated second
     realtime: bool = False       # True: paced to the host clock (drop-oldest queue, as a real rig)
     render: dict = field(default_factory=dict)  # [sim.render]: fringescan.sim.render.RenderOptions fields
@@ -134,6 +140,10 @@ class SimConfig:
             raise ValueError(f"sim.drop_rate must be in [0, 1), got {self.drop_rate}")
         if self.stall_after_images < 0:
             raise ValueError(f"sim.stall_after_images must be >= 0, got {self.stall_after_images}")
+        if self.trigger not in ("software", "hardware"):
+            raise ValueError(f"sim.trigger must be 'software' or 'hardware', got {self.trigger!r}")
+        if self.trigger_delay_s < 0:
+            raise ValueError(f"sim.trigger_delay_s must be >= 0, got {self.trigger_delay_s}")
         if not isinstance(self.render, dict):
             raise ValueError(f"[sim.render] must be a table of RenderOptions fields, got {self.render!r}")
 

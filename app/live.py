@@ -383,6 +383,16 @@ class LatencyTracker:
             return float(np.percentile(self.samples_ms, q)) if self.samples_ms else float("nan")
 
 
+def make_reconstructor(rig, worker: str, fuser=None):
+    """(reconstruct, fuser) for the worker kind: "process" runs the real reconstruction (and the
+    fuser, by its window) in a child process; "thread" calls it on the worker thread."""
+    if worker == "process":
+        return ProcessReconstructor(rig, fuse_window=getattr(fuser, "window", 0) if fuser is not None else 0), None
+    if worker == "thread":
+        return default_reconstruct(), fuser
+    raise ValueError(f"worker must be 'process' or 'thread', got {worker!r}")
+
+
 class ReconstructionWorker:
     """Takes CaptureItems off the queue, reconstructs, fuses (optional), hands the result on.
 
@@ -431,6 +441,8 @@ class ReconstructionWorker:
             else:  # a ProcessReconstructor fuses in its process
                 fused = getattr(result, "fused", None)
         except Exception as exc:  # contract: reconstruct never raises; a bug must still not kill the scan
+            if self._abandoned.is_set():
+                return  # shutdown ended this frame's process on purpose (counted unfinished)
             self.counters.reconstruct_errors += 1
             msg = f"frame {item.frame.index}: reconstruction failed: {type(exc).__name__}: {exc}"
             self.errors.append(msg)
@@ -624,6 +636,8 @@ class Scanner:
         self.record = record
         if drop_oldest is None:
             drop_oldest = not devices.virtual_time
+        if reconstruct is None:
+            reconstruct, fuser = make_reconstructor(devices.rig, capture.worker, fuser)
         self.queue = FrameQueue(capture.queue_size, drop_oldest=drop_oldest, counters=self.counters)
         self.worker = ReconstructionWorker(devices.rig, self.queue, self.counters, reconstruct=reconstruct,
                                            fuser=fuser, on_result=on_result, latency=self.report.latency)
@@ -831,7 +845,8 @@ def _open_sim(sc, *, scene: str | None, size: tuple[int, int] | None) -> Devices
     projector = SimProjector(sim_rig.projector, clock, timing)
     stall = {"right": sc.stall_after_images} if sc.stall_after_images else None
     pair = SimCameraPair(renderer, projector, clock, timing, seed=sc.seed, stall_after_images=stall,
-                         sizes={"left": sim_rig.left.size, "right": sim_rig.right.size})
+                         sizes={"left": sim_rig.left.size, "right": sim_rig.right.size},
+                         trigger=sc.trigger, trigger_delay_s=sc.trigger_delay_s)
     return Devices(projector, dict(pair.cameras), sim_rig.to_rig(), clock, virtual_time=not sc.realtime,
                    extra={"sim_rig": sim_rig, "scene": scene_obj, "renderer": renderer, "pair": pair})
 
@@ -876,7 +891,7 @@ class ViewerSink:
 
 
 def replay_session(session_dir, *, on_result=None, reconstruct=None, fuser=None, rig=None,
-                   queue_size: int = 2, frames: int | None = None,
+                   queue_size: int = 2, frames: int | None = None, worker_kind: str = "process",
                    shutdown_timeout_s: float = 2.0) -> ScanReport:
     """Stream a recorded session through the same worker (every frame: the queue blocks).
 
@@ -885,6 +900,8 @@ def replay_session(session_dir, *, on_result=None, reconstruct=None, fuser=None,
     from fringescan.session import SessionReader
 
     reader = SessionReader(session_dir)
+    if reconstruct is None:
+        reconstruct, fuser = make_reconstructor(rig or reader.rig, worker_kind, fuser)
     report = ScanReport()
     q = FrameQueue(queue_size, drop_oldest=False, counters=report.counters)
     worker = ReconstructionWorker(rig or reader.rig, q, report.counters, reconstruct=reconstruct, fuser=fuser,

@@ -6,6 +6,7 @@ an empty cloud and says why in ``warnings``.
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -210,10 +211,9 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     near, far = o.depth_range_mm
     f, B = rect.focal_px, rect.baseline_mm
     off = rect.cx_left - rect.cx_right
-    mo = MatchOptions(o.match.occlusion_cost, o.match.texture_scale, o.match.width_scale, o.match.prior_scale,
-                      (f * B / far + off, f * B / near + off))
+    mo = dataclasses.replace(o.match, disparity_range_px=(f * B / far + off, f * B / near + off))
     match = match_crossings(cross["left"], cross["right"], fms["left"].white, fms["right"].white, mo,
-                            coarse_rows=o.coarse_rows)
+                            coarse_rows=o.coarse_rows, masks=(regions["left"].mask, regions["right"].mask))
     clock.lap("matching")
     ok = match >= 0
     if ok.sum() < 10:

@@ -11,6 +11,8 @@ a fused cloud for it:
    from the frame's own noise, except where the newest frame has no data (that is how holes fill);
 3. per camera, X, Y, Z and texture are super-resolved on a finer grid (``core.superres``, L1 + bilateral
    TV) from the newest frame's and the registered frames' samples; the left and right results are merged.
+   X, Y, Z are solved as the range along each HR pixel's ray (the three maps under the constraint that
+   a camera's points lie on its rays), texture by the robust shift-and-add.
 
 Robustness: a frame is stored only with its self-consistent samples (outliers never enter the window); a
 registration that does not agree with the new frame drops the history; a blank frame is passed through
@@ -18,6 +20,7 @@ and leaves the window alone.  ``push`` never raises on frame content; what happe
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -45,6 +48,8 @@ class TemporalOptions:
     age_decay : weight of a sample per frame of age (1: all frames of the window count alike).
     bias_px : width (camera pixels) of the smooth range correction of registered frames against the
         newest one (0: none); residuals beyond ``bias_clip_mm`` do not enter it.
+    min_noise_mm : floor on the noise scale handed to the super-resolution (below it the L1 prior would
+        flatten real detail).
     cpd, superres : options of the two stages.
     """
 
@@ -56,6 +61,7 @@ class TemporalOptions:
     texture_eps: float = 3.0
     age_decay: float = 1.0
     bias_px: float = 8.0
+    min_noise_mm: float = 0.05
     bias_clip_mm: float = 2.0
     cpd: CPDOptions = field(default_factory=CPDOptions)
     superres: SuperResOptions = field(default_factory=SuperResOptions)
@@ -307,15 +313,24 @@ class TemporalFuser:
                 wts.append(w)
                 used = max(used, age + 1)
             uv, vals, wts = np.concatenate(uv), np.concatenate(vals), np.concatenate(wts)
-            eps = np.array([report.noise_mm[cam]] * 3 + [eps_tex] * 3, np.float32)
-            eps[:3] = np.maximum(eps[:3], 0.02)
-            sr = super_resolve(uv, vals, wts, c["box"], eps, opt.superres)
-            img = sr.image
-            valid = sr.valid & np.all(np.isfinite(img), axis=0)
-            xyz_hr = np.moveaxis(img[:3], 0, -1)
-            tex_hr = np.clip(np.rint(np.moveaxis(img[3:], 0, -1)), 0, 255)
+            # X, Y, Z of a camera's map are one range per pixel ray (every dense point, and every
+            # registered sample at its projected position, lies on its ray): super-resolve the range and
+            # rebuild X, Y, Z on the HR rays -- a third of the unknowns, and points stay on their rays
+            centre32 = self.centres[cam].astype(np.float32)
+            rng_s = np.linalg.norm(vals[:, :3] - centre32, axis=1, keepdims=True)
+            eps = np.array([max(report.noise_mm[cam], opt.min_noise_mm)], np.float32)
+            sr = super_resolve(uv, rng_s, wts, c["box"], eps, opt.superres)
+            # texture: the robust shift-and-add start is enough (it is looked at, not measured)
+            tex = super_resolve(uv, vals[:, 3:], wts, c["box"], np.full(3, eps_tex, np.float32),
+                                dataclasses.replace(opt.superres, iterations=0, robust_passes=0))
+            valid = sr.valid & np.isfinite(sr.image[0]) & np.all(np.isfinite(tex.image), axis=0)
+            gu, gv = sr.camera_coords()
+            rays = np.stack([gu, gv, np.ones_like(gu)], -1) @ np.linalg.inv(c["H"]).T
+            rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+            xyz_hr = (self.centres[cam] + rays * sr.image[0][..., None]).astype(np.float32)
+            xyz_hr[~valid] = np.nan
+            tex_hr = np.clip(np.rint(np.moveaxis(tex.image, 0, -1)), 0, 255)
             tex_hr = np.where(valid[..., None], tex_hr, 0).astype(np.uint8)
-            xyz_hr = np.where(valid[..., None], xyz_hr, np.nan).astype(np.float32)
             report.maps[cam] = DenseMaps(xyz=xyz_hr, texture=tex_hr, valid=valid)
             out_pts.append(xyz_hr[valid])
             out_col.append(tex_hr[valid])

@@ -51,6 +51,12 @@ def add_viewer_args(parser: argparse.ArgumentParser) -> None:
     import rerun as rr
 
     rr.script_add_args(parser)
+    helps = {"serve": "serve gRPC on 127.0.0.1 (URL printed), kept up after the scan until Ctrl-C",
+             "headless": "spawn no viewer (without another option: save to fringescan-DATE.rrd here)",
+             "save": "save to this .rrd file"}
+    for action in parser._actions:  # say what these options do here (see the module docstring)
+        if action.dest in helps:
+            action.help = helps[action.dest]
 
 
 def has_display() -> bool:

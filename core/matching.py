@@ -16,15 +16,17 @@ from .fringes import Crossings
 
 # sample offsets across the fringe (local half-periods) and along it (rows) for the texture
 # descriptor: wide enough that smooth texture still tells a fringe from its neighbour one period away
-_OFFSETS_X = np.array([-4.0, -2.0, -1.0, -0.5, 0.0, 0.5, 1.0, 2.0, 4.0], np.float32)
-_OFFSETS_Y = np.array([-6.0, 0.0, 6.0], np.float32)
+_OFFSETS_X = np.array([-4.0, -2.0, -1.0, 0.0, 1.0, 2.0, 4.0], np.float32)
+_OFFSETS_Y = np.array([-5.0, 0.0, 5.0], np.float32)
 
 
 @dataclass(frozen=True)
 class MatchOptions:
     """Costs of the row matcher (dimensionless; a match is kept when it costs less than two skips).
 
-    occlusion_cost : cost of leaving one crossing unmatched.
+    occlusion_cost : cost of leaving one crossing unmatched between matches (occluded, false).
+    edge_skip_fraction : the cost of one left unmatched before the first or after the last match of
+        a row (out of the other camera's view), as a fraction of ``occlusion_cost``.
     texture_scale : mean absolute difference of gain-normalised white samples that costs 1.
     width_scale : |log| ratio of local fringe widths that costs 1.
     prior_scale : cost 1 at this distance (in local half-periods) from a prior right position.
@@ -32,6 +34,7 @@ class MatchOptions:
     """
 
     occlusion_cost: float = 1.0
+    edge_skip_fraction: float = 0.8
     texture_scale: float = 0.06
     width_scale: float = 0.7
     prior_scale: float = 0.5
@@ -97,47 +100,63 @@ def _widths_kernel(x, rs, radius, out):
 
 
 @numba.njit(cache=True)
-def _descriptor_kernel(img, x, rows, hw, ox, oy, out):
+def _descriptor_kernel(img, mask, x, rows, hw, ox, oy, out):
     h, w = img.shape
-    k = 0
     for a in range(x.size):
         tot = 0.0
+        cnt = 0
         k = 0
         for yo in oy:
-            yy = min(max(rows[a] + yo, 0.0), h - 1.001)
-            y0 = int(yy)
-            fy = yy - y0
+            yy = rows[a] + yo
             for xo in ox:
-                xx = min(max(x[a] + xo * hw[a], 0.0), w - 1.001)
+                xx = x[a] + xo * hw[a]
+                if not (0.0 <= yy <= h - 1.001 and 0.0 <= xx <= w - 1.001):
+                    out[a, k] = np.nan  # off the image: no evidence either way
+                    k += 1
+                    continue
+                if not mask[int(yy + 0.5), int(xx + 0.5)]:
+                    # off the lit object: what lies there differs between the views (a limb, the
+                    # background), so it is no evidence either way
+                    out[a, k] = np.nan
+                    k += 1
+                    continue
+                y0 = int(yy)
+                fy = yy - y0
                 x0 = int(xx)
                 fx = xx - x0
                 v = ((img[y0, x0] * (1 - fx) + img[y0, x0 + 1] * fx) * (1 - fy)
                      + (img[y0 + 1, x0] * (1 - fx) + img[y0 + 1, x0 + 1] * fx) * fy)
                 out[a, k] = v
                 tot += v
+                cnt += 1
                 k += 1
-        mean = max(tot / k, 1.0)  # grey levels: a black patch is not amplified into noise
+        mean = max(tot / max(cnt, 1), 1.0)  # grey levels: a black patch is not amplified into noise
         for q in range(k):
             out[a, q] /= mean
     return out
 
 
-def texture_descriptors(white: np.ndarray, c: Crossings, widths: np.ndarray) -> np.ndarray:
+def texture_descriptors(white: np.ndarray, c: Crossings, widths: np.ndarray,
+                        mask: np.ndarray | None = None) -> np.ndarray:
     """(N, K) float32 gain-normalised samples of the white image around each crossing.
 
-    Samples sit at fractions of the local half-period across the fringe and a few rows along it,
-    so the descriptor is the same in both views whatever the fringe width and the camera gain.
+    Samples sit at multiples of the local half-period across the fringe and a few rows along it, so
+    the descriptor is the same in both views whatever the fringe width and the camera gain; wide
+    enough that smooth texture still tells a fringe from the one a period away.  Samples off
+    ``mask`` (the object's lit region) or the image are NaN and left out of the comparison.
     """
     out = np.empty((len(c), _OFFSETS_X.size * _OFFSETS_Y.size), np.float32)
     if len(c) == 0:
         return out
     hw = np.maximum(np.asarray(widths, np.float64), 1.0)
-    return _descriptor_kernel(np.asarray(white, np.float32), c.x, c.rows.astype(np.float64), hw,
+    m = np.ones(white.shape, np.bool_) if mask is None else np.asarray(mask, np.bool_)
+    return _descriptor_kernel(np.asarray(white, np.float32), m, c.x, c.rows.astype(np.float64), hw,
                               _OFFSETS_X.astype(np.float64), _OFFSETS_Y.astype(np.float64), out)
 
 
 @numba.njit(cache=True)
-def _dp_rows(lx, lp, lrs, lw, lgl, lgr, lf, rx, rp, rrs, rw, rgl, rgr, rf, prior, occ, tex_s, wid_s, pri_s, dlo, dhi, rows, match):
+def _dp_rows(lx, lp, lrs, lw, lgl, lgr, lf, rx, rp, rrs, rw, rgl, rgr, rf, prior, occ, edge_frac, tex_s, wid_s, pri_s,
+             dlo, dhi, rows, match):
     k = lf.shape[1]
     for y in rows:
         la, lb = lrs[y], lrs[y + 1]
@@ -148,11 +167,15 @@ def _dp_rows(lx, lp, lrs, lw, lgl, lgr, lf, rx, rp, rrs, rw, rgl, rgr, rf, prior
             continue
         D = np.empty((n + 1, m + 1), np.float64)
         B = np.empty((n + 1, m + 1), np.int8)
+        # crossings before the first match or after the last one are out of the other view, not
+        # occluded: they cost less, so slipping a whole run by a fringe (two interior skips to gain
+        # two matches at the row's end) is no longer a tie that faint texture alone must break
+        oe = edge_frac * occ
         for j in range(m + 1):
-            D[0, j] = j * occ
+            D[0, j] = j * oe
             B[0, j] = 2
         for i in range(1, n + 1):
-            D[i, 0] = i * occ
+            D[i, 0] = i * oe
             B[i, 0] = 1
             a = la + i - 1
             xlo = lx[a] - dhi[a]
@@ -168,9 +191,13 @@ def _dp_rows(lx, lp, lrs, lw, lgl, lgr, lf, rx, rp, rrs, rw, rgl, rgr, rf, prior
                 # outside the disparity window only skips are possible: the cell stays cheap
                 if lp[a] == rp[b] and rx[b] >= xlo and rx[b] <= xhi:
                     tc = 0.0
+                    nq = 0
                     for q in range(k):
-                        tc += abs(lf[a, q] - rf[b, q])
-                    c = min(tc / k / tex_s, 3.0)
+                        dq = lf[a, q] - rf[b, q]
+                        if dq == dq:  # both samples on the object
+                            tc += abs(dq)
+                            nq += 1
+                    c = min(tc / max(nq, 1) / tex_s, 3.0)
                     # widths on each side; an occlusion next to one crossing spoils one side only
                     wc = 3.0
                     if lgl[a] > 0 and rgl[b] > 0:
@@ -187,7 +214,18 @@ def _dp_rows(lx, lp, lrs, lw, lgl, lgr, lf, rx, rp, rrs, rw, rgl, rgr, rf, prior
                         bb = 0
                 D[i, j] = best
                 B[i, j] = bb
-        i, j = n, m
+        # best end state: a row ends on its last match, the rest left unmatched at the edge cost
+        bi, bj = n, m
+        best_end = D[n, m]
+        for i in range(n + 1):
+            for j in range(m + 1):
+                if not ((i == 0 and j == 0) or B[i, j] == 0):
+                    continue
+                t = D[i, j] + ((n - i) + (m - j)) * oe
+                if t < best_end - 1e-12:
+                    best_end = t
+                    bi, bj = i, j
+        i, j = bi, bj
         while i > 0 and j > 0:
             bb = B[i, j]
             if bb == 0:
@@ -201,10 +239,12 @@ def _dp_rows(lx, lp, lrs, lw, lgl, lgr, lf, rx, rp, rrs, rw, rgl, rgr, rf, prior
     return match
 
 
-def crossing_features(left: Crossings, right: Crossings, white_left: np.ndarray, white_right: np.ndarray):
+def crossing_features(left: Crossings, right: Crossings, white_left: np.ndarray, white_right: np.ndarray,
+                      masks: tuple[np.ndarray, np.ndarray] | None = None):
     """(left widths, left descriptors, right widths, right descriptors) for :func:`match_rows`."""
     lw, rw = local_widths(left), local_widths(right)
-    return lw, texture_descriptors(white_left, left, lw), rw, texture_descriptors(white_right, right, rw)
+    ml, mr = masks if masks is not None else (None, None)
+    return lw, texture_descriptors(white_left, left, lw, ml), rw, texture_descriptors(white_right, right, rw, mr)
 
 
 def match_rows(left: Crossings, right: Crossings, white_left: np.ndarray, white_right: np.ndarray,
@@ -242,7 +282,8 @@ def match_rows(left: Crossings, right: Crossings, white_left: np.ndarray, white_
     lgl, lgr = side_gaps(left)
     rgl, rgr = side_gaps(right)
     return _dp_rows(left.x, left.polarity, left.row_start, lw, lgl, lgr, lf, right.x, right.polarity,
-                    right.row_start, rw, rgl, rgr, rf, prior, o.occlusion_cost, o.texture_scale, o.width_scale, o.prior_scale,
+                    right.row_start, rw, rgl, rgr, rf, prior, o.occlusion_cost, o.edge_skip_fraction,
+                    o.texture_scale, o.width_scale, o.prior_scale,
                     dlo, dhi, rows, match)
 
 
@@ -273,6 +314,9 @@ def disparity_prior(left: Crossings, right: Crossings, match: np.ndarray, labels
 
 @numba.njit(cache=True)
 def _curve_prior_kernel(order, labels, rows, disp, x, rr, min_votes, out):
+    # per fringe curve (crossings sorted by row), the median disparity of its matched crossings in a
+    # window centred on the row: centred so that a trend along the fringe (a slanted surface) gives
+    # its value at the row, not a value pulled towards the curve's middle near its ends
     n = order.size
     buf = np.empty(2 * rr + 2, np.float64)
     s = 0
@@ -281,15 +325,22 @@ def _curve_prior_kernel(order, labels, rows, disp, x, rr, min_votes, out):
         lab = labels[order[s]]
         while e < n and labels[order[e]] == lab:
             e += 1
+        y_first = rows[order[s]]
+        y_last = rows[order[e - 1]]
         lo = s
         for k in range(s, e):
             a = order[k]
             y = rows[a]
-            while rows[order[lo]] < y - rr:
+            r = min(rr, y - y_first, y_last - y)
+            if r < 8:
+                r = min(rr, 8)  # too close to an end for a centred window: take a short one
+            while lo < e and rows[order[lo]] < y - r:
                 lo += 1
-            cnt = 0
             q = lo
-            while q < e and rows[order[q]] <= y + rr:
+            while q > s and rows[order[q - 1]] >= y - r:
+                q -= 1
+            cnt = 0
+            while q < e and rows[order[q]] <= y + r:
                 v = disp[order[q]]
                 if v == v and cnt < buf.size:
                     buf[cnt] = v
@@ -325,13 +376,14 @@ def _prior_kernel(x, rows, rs, disp, widths, rr, cw, min_votes, out):
 
 def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, white_right: np.ndarray,
                     options: MatchOptions | None = None, coarse_rows: int = 160,
-                    window_widths: float = 3.0) -> np.ndarray:
+                    window_widths: float = 3.0, masks: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Match change-overs in three passes, coarse rows first, then every row near what they agree on.
 
     1. Every few rows (about ``coarse_rows`` rows in all) with the full disparity range.
     2. Every row, each crossing searched within ``window_widths`` local half-periods of the
        disparity its coarse neighbours agree on (the median), with that position as a prior cost.
     3. A match further than half a half-period from the median of its own neighbours is dropped.
+    masks : optional (left, right) (H, W) bool regions of interest for the texture descriptors.
     Returns (N_left,) int64 partner index in ``right`` or -1.
     """
     from .axis import link_fringe_curves
@@ -341,11 +393,13 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
     labels = link_fringe_curves(left.x, left.polarity, left.row_start)
     step = max(1, h // max(1, coarse_rows))
     coarse = np.arange(step // 2, h, step)
-    feats = crossing_features(left, right, white_left, white_right)
+    feats = crossing_features(left, right, white_left, white_right, masks)
     m1 = match_rows(left, right, white_left, white_right, o, rows=coarse, features=feats)
     if (m1 >= 0).sum() < 20:
         return match_rows(left, right, white_left, white_right, o, features=feats)
-    prior = disparity_prior(left, right, m1, labels, rows_radius=3 * step + 1, widths=feats[0])
+    # a long stretch of the fringe curve votes: a run of rows that slipped by a period together is
+    # outvoted by the rest of the curve (the median of a smooth trend is its middle value)
+    prior = disparity_prior(left, right, m1, labels, rows_radius=max(3 * step + 1, h // 8), widths=feats[0])
     hw = np.maximum(feats[0], 1.0)
     ok1 = m1 >= 0
     d1 = left.x[ok1] - right.x[m1[ok1]]

@@ -29,20 +29,22 @@ class SuperResOptions:
 
     scale : HR pixels per camera pixel along each axis (> 0; 1 keeps the camera's grid).
     iterations : gradient-descent iterations.
-    lam : weight of the bilateral-TV prior relative to the data of one frame (per camera pixel).
+    lam : weight of the bilateral-TV prior per HR pixel, relative to one sample's data term.
     alpha : BTV decay per pixel of shift, in (0, 1).
     radius : BTV window radius P (shifts -P..P in each axis).
     support : minimum normalised sample density (fraction of one full frame) for an HR pixel to be solved.
     trend_px : width (camera pixels) of the low-pass trend the prior leaves alone (0: Farsiu's plain BTV).
+    robust_passes : Cauchy reweightings of the shift-and-add start (0: plain weighted mean).
     """
 
     scale: float = 2.0
     iterations: int = 12
-    lam: float = 0.15
+    lam: float = 0.3
     alpha: float = 0.7
     radius: int = 1
-    support: float = 0.15
+    support: float = 0.5
     trend_px: float = 2.0
+    robust_passes: int = 2
 
     def __post_init__(self) -> None:
         if not self.scale > 0:
@@ -78,7 +80,7 @@ class SuperResResult:
         return np.meshgrid(u, v)
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, fastmath=True)
 def _data_grad(x, i0, j0, fi, fj, z, w, eps, grad):
     # gradient of sum_i w_i rho(A_i x - z_i); channels in parallel so that the scatter has no race
     C = x.shape[0]
@@ -103,11 +105,13 @@ def _data_grad(x, i0, j0, fi, fj, z, w, eps, grad):
             grad[c, a + 1, b + 1] += g * w11
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, fastmath=True)
 def _btv_grad(x, mask, shifts, coef, eps, lam, grad):
-    # gradient of lam * sum_p sum_s coef_s rho(x_p - x_{p+s}) over pairs of supported pixels
+    # gradient of lam * sum_p sum_s coef_s rho(x_p - x_{p+s}) over pairs of supported pixels; shifts holds
+    # one of each (s, -s) pair: the pair's derivative is computed once and given to both ends
     C, H, W = x.shape
     S = shifts.shape[0]
+    g = np.zeros((S, C, H, W), np.float32)
     for i in prange(H):
         for j in range(W):
             if not mask[i, j]:
@@ -117,9 +121,23 @@ def _btv_grad(x, mask, shifts, coef, eps, lam, grad):
                 jj = j + shifts[s, 1]
                 if ii < 0 or ii >= H or jj < 0 or jj >= W or not mask[ii, jj]:
                     continue
+                k = np.float32(4.0) * lam * coef[s]     # both orderings of the pair, both ends
                 for c in range(C):
                     d = x[c, i, j] - x[c, ii, jj]
-                    grad[c, i, j] += 2.0 * lam * coef[s] * d / np.sqrt(d * d + eps[c] * eps[c])
+                    g[s, c, i, j] = k * d / np.sqrt(d * d + eps[c] * eps[c])
+    for i in prange(H):
+        for j in range(W):
+            if not mask[i, j]:
+                continue
+            for s in range(S):
+                ii = i - shifts[s, 0]
+                jj = j - shifts[s, 1]
+                inside = 0 <= ii < H and 0 <= jj < W
+                for c in range(C):
+                    acc = g[s, c, i, j]
+                    if inside:
+                        acc -= g[s, c, ii, jj]
+                    grad[c, i, j] += np.float32(0.5) * acc
 
 
 @njit(cache=True, parallel=True)
@@ -131,27 +149,47 @@ def _btv_diag(mask, shifts, coef, lam, out):
             acc = 0.0
             if mask[i, j]:
                 for s in range(S):
-                    ii = i + shifts[s, 0]
-                    jj = j + shifts[s, 1]
-                    if 0 <= ii < H and 0 <= jj < W and mask[ii, jj]:
-                        acc += coef[s]
+                    for sign in (1, -1):
+                        ii = i + sign * shifts[s, 0]
+                        jj = j + sign * shifts[s, 1]
+                        if 0 <= ii < H and 0 <= jj < W and mask[ii, jj]:
+                            acc += coef[s]
             out[i, j] = 4.0 * lam * acc
 
 
-def _bilinear_scatter(shape, i0, j0, fi, fj, values):
-    """A^T values: (N,) or (C, N) scattered onto (H, W) with bilinear weights."""
-    h, w = shape
-    idx = i0 * w + j0
-    out = []
-    vals = values if values.ndim == 2 else values[None]
-    for v in vals:
-        acc = np.bincount(idx, v * (1 - fi) * (1 - fj), minlength=h * w)
-        acc += np.bincount(idx + 1, v * (1 - fi) * fj, minlength=h * w)
-        acc += np.bincount(idx + w, v * fi * (1 - fj), minlength=h * w)
-        acc += np.bincount(idx + w + 1, v * fi * fj, minlength=h * w)
-        out.append(acc[:h * w].reshape(h, w))
-    out = np.stack(out).astype(np.float32)
-    return out if values.ndim == 2 else out[0]
+@njit(cache=True)
+def _scatter(H, W, i0, j0, fi, fj, values, weights):
+    # A^T (weights * values) for every channel, and A^T weights: (C, H, W) and (H, W) float32
+    C = values.shape[0]
+    num = np.zeros((C, H, W), np.float32)
+    den = np.zeros((H, W), np.float32)
+    for k in range(i0.shape[0]):
+        a = i0[k]
+        b = j0[k]
+        v = fi[k]
+        u = fj[k]
+        wk = weights[k]
+        w00 = wk * (1 - v) * (1 - u)
+        w01 = wk * (1 - v) * u
+        w10 = wk * v * (1 - u)
+        w11 = wk * v * u
+        den[a, b] += w00
+        den[a, b + 1] += w01
+        den[a + 1, b] += w10
+        den[a + 1, b + 1] += w11
+        for c in range(C):
+            z = values[c, k]
+            num[c, a, b] += w00 * z
+            num[c, a, b + 1] += w01 * z
+            num[c, a + 1, b] += w10 * z
+            num[c, a + 1, b + 1] += w11 * z
+    return num, den
+
+
+def _predict(x, i0, j0, fi, fj):
+    """A x: bilinear read of every channel of x (C, H, W) at the samples; (C, N)."""
+    a = x[:, i0, j0] * ((1 - fi) * (1 - fj)) + x[:, i0, j0 + 1] * ((1 - fi) * fj)
+    return a + x[:, i0 + 1, j0] * (fi * (1 - fj)) + x[:, i0 + 1, j0 + 1] * (fi * fj)
 
 
 def _masked_blur(x: np.ndarray, mask: np.ndarray, sigma: float) -> np.ndarray:
@@ -217,9 +255,7 @@ def super_resolve(uv: np.ndarray, values: np.ndarray, weights: np.ndarray, box: 
     if len(w) == 0:
         return SuperResResult(np.full((C, H, W), np.nan, np.float32), np.zeros((H, W), bool), (u0, v0), s)
 
-    den = _bilinear_scatter((H, W), i0, j0, fi, fj, w)
-    num = _bilinear_scatter((H, W), i0, j0, fi, fj, z * w[None])
-    # normalised convolution (shift-and-add) as the start, and the support of the data
+    _, den = _scatter(H, W, i0, j0, fi, fj, z[:0], w)
     sigma = max(0.5 * s, 0.5)
     ksize = int(2 * np.ceil(2.5 * sigma) + 1)
     den_b = cv2.GaussianBlur(den, (ksize, ksize), sigma)
@@ -227,25 +263,37 @@ def super_resolve(uv: np.ndarray, values: np.ndarray, weights: np.ndarray, box: 
     valid = den_b > options.support * one_frame
     # solve every pixel a sample touches (predictions must not read unsolved pixels), return the supported
     mask = valid | (den > 0)
-    x = np.empty((C, H, W), np.float32)
-    for c in range(C):
-        x[c] = cv2.GaussianBlur(num[c], (ksize, ksize), sigma) / np.maximum(den_b, 1e-12)
-    # where the raw density is high enough, the unblurred ratio is the sharper start
-    sharp = den > 0.5 * one_frame
-    x[:, sharp] = num[:, sharp] / den[sharp]
+
+    def shift_and_add(wk):
+        # normalised convolution of the samples with weights wk (N,); unblurred where dense enough
+        n, d = _scatter(H, W, i0, j0, fi, fj, z, wk)
+        db = cv2.GaussianBlur(d, (ksize, ksize), sigma)
+        hit = d > 0.5 * one_frame
+        out = np.empty((C, H, W), np.float32)
+        for c in range(C):
+            out[c] = cv2.GaussianBlur(n[c], (ksize, ksize), sigma) / np.maximum(db, 1e-12)
+            out[c][hit] = n[c][hit] / d[hit]
+        return out
+
+    # robust start: shift-and-add, then a few Cauchy reweightings (an outlier's weight falls as 1/r^2), so
+    # that the descent starts near the inliers' solution instead of having to travel out of an outlier
+    x = shift_and_add(w)
+    for _ in range(options.robust_passes):
+        r = (_predict(x, i0, j0, fi, fj) - z) / (2.0 * eps[:, None])
+        x = shift_and_add((w / (1.0 + np.sum(r * r, axis=0))).astype(np.float32))
     x[:, ~mask] = 0.0
 
     P = options.radius
     shifts, coef = [], []
-    for l in range(-P, P + 1):
+    for l in range(0, P + 1):
         for m in range(-P, P + 1):
-            if l or m:
+            if l > 0 or m > 0:          # one shift of each (s, -s) pair
                 shifts.append((l, m))
                 coef.append(options.alpha ** (abs(l) + abs(m)))
     shifts = np.asarray(shifts, np.int64)
     coef = np.asarray(coef, np.float32)
     diag_btv = np.zeros((H, W), np.float32)
-    lam = np.float32(options.lam * one_frame)     # relative to one frame's samples per HR pixel
+    lam = np.float32(options.lam)
     _btv_diag(mask, shifts, coef, lam, diag_btv)
     # Jacobi step: 1 / (Gershgorin bound of the Hessian), per pixel and channel
     inv_diag = 1.0 / np.maximum(den + diag_btv, 1e-6)

@@ -15,6 +15,7 @@ as the renderer draws; ``realtime=True`` paces it to the host clock (never faste
 """
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 from dataclasses import dataclass
@@ -109,6 +110,16 @@ class SimProjector(Lifecycle):
         # (time light changes, ns, frame, pattern): what the screen emits from that time on.
         self._history: list[tuple[int, int, str]] = [(-(2 ** 62), 0, "black")]
         self._frame = 0
+        self._sync_listeners: list = []  # hardware-triggered cameras: called with each swap time
+
+    def add_sync_listener(self, fn) -> None:
+        """Call ``fn(swap_ns)`` at every buffer swap: the projector's sync output, wired to the
+        trigger line of hardware-triggered cameras."""
+        self._sync_listeners.append(fn)
+
+    def remove_sync_listener(self, fn) -> None:
+        if fn in self._sync_listeners:
+            self._sync_listeners.remove(fn)
 
     @property
     def size(self) -> tuple[int, int]:
@@ -151,7 +162,10 @@ class SimProjector(Lifecycle):
             visible_ns = swap_ns + int(round(self.timing.display_latency_s * 1e9))
             self._history.append((visible_ns, self._frame, pattern))
             del self._history[:-64]  # cameras look back one exposure at most
-            return DisplayEvent(self._frame, swap_ns, pattern)
+            listeners = list(self._sync_listeners)
+        for fn in listeners:
+            fn(swap_ns)
+        return DisplayEvent(self._frame, swap_ns, pattern)
 
     def white(self, *, timeout_s: float = 1.0) -> DisplayEvent:
         return self.show("white", timeout_s=timeout_s)
@@ -188,7 +202,8 @@ class SimCameraPair:
 
     def __init__(self, renderer, projector: SimProjector, clock: SimClock, timing: SimTiming = SimTiming(),
                  *, seed: int = 0, stall_after_images: dict[str, int] | None = None,
-                 sizes: dict[str, tuple[int, int]] | None = None) -> None:
+                 sizes: dict[str, tuple[int, int]] | None = None, trigger: str = "software",
+                 trigger_delay_s: float = 0.0) -> None:
         self.renderer = renderer
         self.projector = projector
         self.clock = clock
@@ -198,7 +213,8 @@ class SimCameraPair:
         self._lock = threading.RLock()
         stall = stall_after_images or {}
         sizes = sizes or {}
-        self.cameras = {name: SimCamera(name, self, stall_after_images=stall.get(name, 0), size=sizes.get(name))
+        self.cameras = {name: SimCamera(name, self, stall_after_images=stall.get(name, 0), size=sizes.get(name),
+                                        trigger=trigger, trigger_delay_s=trigger_delay_s)
                         for name in ("left", "right")}
         self.renders = 0
 
@@ -221,7 +237,11 @@ class SimCameraPair:
                     # A standard pattern goes by name (the renderer's exact fringe profile, the one
                     # pattern_image draws); a loaded one as the image itself.
                     shown = pattern if pattern in PATTERN_NAMES else self.projector.image(pattern)
-                    views = self.renderer.render_images(t_frames, shown)
+                    # Make the simulator's GL context current for the draw (and restore the previous
+                    # one after): a projector window in the same process makes its own current.
+                    ctx = getattr(self.renderer, "ctx", None)
+                    with ctx if ctx is not None else contextlib.nullcontext():
+                        views = self.renderer.render_images(t_frames, shown)
                     self.renders += 1
                     if len(self._cache) > 8:
                         self._cache.pop(next(iter(self._cache)))
@@ -235,11 +255,23 @@ class SimCameraPair:
 
 
 class SimCamera(Lifecycle):
-    """One simulated camera (software or hardware-line trigger, device timestamps)."""
+    """One simulated camera with device timestamps.
+
+    trigger : "software" (exposes on `trigger()`) or "hardware" (its trigger line is wired to the
+    projector's sync output: it exposes ``trigger_delay_s`` after every swap, the camera's own
+    trigger delay covering the display latency).
+    """
 
     def __init__(self, camera_id: str, pair: SimCameraPair, *, stall_after_images: int = 0,
-                 size: tuple[int, int] | None = None) -> None:
+                 size: tuple[int, int] | None = None, trigger: str = "software",
+                 trigger_delay_s: float = 0.0) -> None:
         super().__init__()
+        if trigger not in ("software", "hardware"):
+            raise ValueError(f"trigger must be 'software' or 'hardware', got {trigger!r}")
+        if trigger_delay_s < 0:
+            raise ValueError(f"trigger_delay_s must be >= 0, got {trigger_delay_s}")
+        self._trigger_mode = trigger
+        self._trigger_delay_ns = int(round(trigger_delay_s * 1e9))
         self._name = f"simulated camera {camera_id!r}"
         self._id = camera_id
         self._pair = pair
@@ -261,20 +293,31 @@ class SimCamera(Lifecycle):
     supports_software_trigger = property(lambda self: True)
     supports_hardware_trigger = property(lambda self: True)
     supports_timestamps = property(lambda self: True)
-    trigger_mode = property(lambda self: "software")
+    trigger_mode = property(lambda self: self._trigger_mode)
 
     def start(self) -> None:
         self._begin_start()
         self._pending.clear()
+        if self._trigger_mode == "hardware":
+            self._pair.projector.add_sync_listener(self._on_sync)
 
     def stop(self) -> None:
         self._end_start()
         self._pending.clear()
+        self._pair.projector.remove_sync_listener(self._on_sync)
+
+    def _on_sync(self, swap_ns: int) -> None:
+        if self.started:
+            self._expose(swap_ns + self._trigger_delay_ns)
 
     def trigger(self) -> None:
         self._require_started("trigger()")
+        if self._trigger_mode != "software":
+            raise DeviceError(f"{self._name} is hardware-triggered (by the projector's sync output)")
+        self._expose(self._pair.clock.now_ns())
+
+    def _expose(self, now: int) -> None:
         pair, tm = self._pair, self._pair.timing
-        now = pair.clock.now_ns()
         with pair._lock:
             jitter = pair.rng.normal(0.0, tm.jitter_s) if tm.jitter_s > 0 else 0.0
             dropped = tm.drop_rate > 0 and pair.rng.random() < tm.drop_rate
@@ -305,3 +348,4 @@ class SimCamera(Lifecycle):
     def close(self) -> None:
         if self._begin_close():
             self._pending.clear()
+            self._pair.projector.remove_sync_listener(self._on_sync)

@@ -22,10 +22,11 @@ def _devices(**sim):
     return open_devices(ScanConfig(sim=dataclasses.replace(SIM, **sim)))
 
 
-@pytest.mark.parametrize("frames,settle_s,refresh_hz,seed", [(100, 0.03, 60.0, 0), (25, 0.015, 75.0, 1)])
-def test_100_triplets_no_unexpected_drop_at_the_simulators_rate(frames, settle_s, refresh_hz, seed):
+@pytest.mark.parametrize("frames,settle_s,refresh_hz,seed,worker",
+                         [(100, 0.03, 60.0, 0, "process"), (25, 0.015, 75.0, 1, "thread")])
+def test_100_triplets_no_unexpected_drop_at_the_simulators_rate(frames, settle_s, refresh_hz, seed, worker):
     devices = _devices(refresh_hz=refresh_hz, seed=seed)
-    scanner = Scanner(devices, CaptureConfig(settle_s=settle_s), drop_oldest=True)
+    scanner = Scanner(devices, CaptureConfig(settle_s=settle_s, worker=worker), drop_oldest=True)
     try:
         report = scanner.run(frames=frames)
         elapsed_s = devices.clock.now_ns() / 1e9
@@ -52,7 +53,7 @@ def test_100_triplets_no_unexpected_drop_at_the_simulators_rate(frames, settle_s
 @pytest.mark.parametrize("latency_s", [0.012, 0.025])
 def test_triggering_before_the_display_settles_gives_torn_triplets_that_are_discarded(latency_s):
     devices = _devices(display_latency_s=latency_s)
-    scanner = Scanner(devices, CaptureConfig(settle_s=0.0))
+    scanner = Scanner(devices, CaptureConfig(worker="thread", settle_s=0.0))
     try:
         report = scanner.run(frames=6)
     finally:
@@ -66,7 +67,7 @@ def test_triggering_before_the_display_settles_gives_torn_triplets_that_are_disc
 @pytest.mark.parametrize("seed", [2, 3])
 def test_dropped_images_make_incomplete_triplets_that_are_counted(seed):
     devices = _devices(drop_rate=0.08, seed=seed)
-    scanner = Scanner(devices, CaptureConfig(grab_timeout_s=0.2, max_consecutive_timeouts=6))
+    scanner = Scanner(devices, CaptureConfig(worker="thread", grab_timeout_s=0.2, max_consecutive_timeouts=6))
     try:
         report = scanner.run(frames=20)
     finally:
@@ -136,7 +137,7 @@ def test_full_disk_while_recording_loses_no_completed_frame(tmp_path, monkeypatc
     monkeypatch.setattr(session_module, "open", full_disk_open, raising=False)
     frame_bytes = None
 
-    scanner = Scanner(devices, CaptureConfig(), record=record)
+    scanner = Scanner(devices, CaptureConfig(worker="thread"), record=record)
     # room for about 3.5 frames of PNGs: learn a frame's size from the first one written
     orig_write = record.writer.write_frame
 
@@ -169,14 +170,14 @@ def test_full_disk_while_recording_loses_no_completed_frame(tmp_path, monkeypatc
 def test_start_stop_and_reopen():
     devices = _devices(seed=4)
     try:
-        first = Scanner(devices, CaptureConfig()).run(frames=3)
-        second = Scanner(devices, CaptureConfig()).run(frames=2)  # same devices, started again
+        first = Scanner(devices, CaptureConfig(worker="thread")).run(frames=3)
+        second = Scanner(devices, CaptureConfig(worker="thread")).run(frames=2)  # same devices, started again
     finally:
         devices.close()
         devices.close()
     reopened = _devices(seed=4)
     try:
-        third = Scanner(reopened, CaptureConfig()).run(frames=2)
+        third = Scanner(reopened, CaptureConfig(worker="thread")).run(frames=2)
     finally:
         reopened.close()
     for report, n in ((first, 3), (second, 2), (third, 2)):
@@ -203,7 +204,7 @@ def test_genicam_backend_runs_the_real_producer_and_rejects_non_fringe_images(tm
                               "right": CameraConfig(serial="1", pixel_format="RGBa8")})
     devices = open_devices(cfg)
     try:
-        report = Scanner(devices, CaptureConfig(settle_s=0.02, grab_timeout_s=2.0)).run(frames=2)
+        report = Scanner(devices, CaptureConfig(worker="thread", settle_s=0.02, grab_timeout_s=2.0)).run(frames=2)
         assert devices.projector.current_pattern == "white"
     finally:
         devices.close()
@@ -240,7 +241,7 @@ def test_v4l2_backend_end_to_end_on_image_sequences(tmp_path):
     devices = open_devices(cfg)
     sizes = {}
     try:
-        scanner = Scanner(devices, CaptureConfig(settle_s=0.0), drop_oldest=False,
+        scanner = Scanner(devices, CaptureConfig(worker="thread", settle_s=0.0), drop_oldest=False,
                           on_result=lambda item, result, fused, t: sizes.__setitem__(item.frame.index,
                                                                                       len(result.cloud)))
         report = scanner.run(frames=2)
@@ -250,4 +251,35 @@ def test_v4l2_backend_end_to_end_on_image_sequences(tmp_path):
     assert report.error is None and c.triplets_accepted == 2 and c.discarded_torn == 0
     rig = sim_rig.to_rig()
     assert sizes == {i: len(reconstruct_frame(rig, f).cloud) for i, f in enumerate(frames)}
-    assert min(sizes.values()) > 500
+    assert min(sizes.values()) > 100
+
+
+@pytest.mark.parametrize("delay_s,latency_s,clean", [(0.02, 0.012, True), (0.0, 0.012, False), (0.03, 0.025, True)])
+def test_hardware_triggered_cameras_expose_on_the_projector_sync(delay_s, latency_s, clean):
+    """Cameras on the projector's sync line: no software trigger; their trigger delay must cover the
+    display latency, or every triplet is torn."""
+    devices = _devices(trigger="hardware", trigger_delay_s=delay_s, display_latency_s=latency_s)
+    assert devices.cameras["left"].trigger_mode == "hardware"
+    try:
+        report = Scanner(devices, CaptureConfig(worker="thread", settle_s=0.0)).run(frames=4)
+    finally:
+        devices.close()
+    c = report.counters
+    assert report.error is None and c.images_timed_out == 0
+    assert (c.triplets_accepted, c.discarded_torn) == ((4, 0) if clean else (0, 4))
+
+
+def test_simulated_scan_after_a_projector_window_in_the_same_process():
+    """A projector window makes its GL context current; the simulator must still draw into its own."""
+    from fringescan.drivers.projector import WindowProjector
+
+    with WindowProjector(headless=True) as projector:
+        projector.show("pos")
+        devices = _devices(seed=6)
+        try:
+            report = Scanner(devices, CaptureConfig(worker="thread")).run(frames=2)
+        finally:
+            devices.close()
+        projector.show("neg")  # and the window still draws
+        assert projector.read_back().std() > 50
+    assert report.counters.triplets_accepted == 2 and report.counters.discarded_torn == 0

@@ -8,6 +8,7 @@ cloud has been logged to Rerun (a real .rrd sink in a temporary folder). Two run
   (warm-up: caches, JIT) is reported apart.
 - ``live``: the simulated devices on the host clock with the drop-oldest queue, as a real rig runs:
   latency includes waiting in the queue; drops show how far the reconstruction is behind capture.
+  Run twice: reconstruction in a child process (the default) and on a thread, to compare.
 """
 from __future__ import annotations
 
@@ -20,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 
-def _run_once(size, frames: int, seed: int, scene: str, realtime: bool, rrd: Path):
+def _run_once(size, frames: int, seed: int, scene: str, realtime: bool, rrd: Path, worker: str):
     from fringescan import viewer
     from fringescan.config import CaptureConfig, ScanConfig, SimConfig
     from fringescan.live import Scanner, ViewerSink, open_devices
@@ -31,7 +32,7 @@ def _run_once(size, frames: int, seed: int, scene: str, realtime: bool, rrd: Pat
     open_s = time.perf_counter() - t0
     rec = viewer.open_recording(argparse.Namespace(save=str(rrd), headless=True, connect=False, serve=False,
                                                    url=None, stdout=False))
-    capture = CaptureConfig()
+    capture = CaptureConfig(worker=worker)
     if not realtime:  # every frame reconstructed: no deadline on the drain at the end
         capture = dataclasses.replace(capture, queue_size=1, shutdown_timeout_s=600.0)
     scanner = Scanner(devices, capture)
@@ -65,13 +66,15 @@ def run(args: argparse.Namespace) -> None:
     scene = getattr(args, "scene", None) or "moving-head"
     print(f"sim rig {size[0]}x{size[1]}, scene {scene}, {frames} triplets per run, seed {args.seed}")
     with tempfile.TemporaryDirectory() as tmp:
-        for mode, realtime in (("paced", False), ("live", True)):
+        for mode, realtime, worker in (("paced", False, "process"), ("live", True, "process"),
+                                       ("live", True, "thread")):
             report, per_frame, wall_s, open_s = _run_once(size, frames, args.seed, scene, realtime,
-                                                          Path(tmp) / f"{mode}.rrd")
+                                                          Path(tmp) / f"{mode}.rrd", worker)
+            mode = f"{mode}, {worker}"
             c = report.counters
             lat = [p[1] for p in per_frame]
             rec = [p[2] for p in per_frame]
-            steady = lat[1:] if mode == "paced" else lat
+            steady = lat[1:] if not realtime else lat
             print(f"[{mode}] setup {open_s:.1f} s; {report.triplets_attempted} triplets in {wall_s:.1f} s "
                   f"({report.triplets_attempted / wall_s:.2f} triplets/s host time); "
                   f"{c.triplets_accepted} accepted, {c.discarded_torn + c.discarded_incomplete} discarded, "
@@ -79,7 +82,7 @@ def run(args: argparse.Namespace) -> None:
             if per_frame:
                 print(f"[{mode}] latency white grabbed -> cloud logged: p50 {_pct(steady, 50):.0f} ms, "
                       f"p95 {_pct(steady, 95):.0f} ms"
-                      + (f" (first frame, warm-up: {lat[0]:.0f} ms)" if mode == "paced" else "")
+                      + (f" (first frame, warm-up: {lat[0]:.0f} ms)" if not realtime else "")
                       + f"; reconstruction p50 {_pct(rec[1:] or rec, 50):.0f} ms; "
                       f"capture (3 patterns, render included) p50 {_pct([p[4] for p in per_frame], 50):.0f} ms; "
                       f"cloud p50 {_pct([p[3] for p in per_frame], 50):.0f} points; shutdown {report.shutdown_s:.2f} s")

@@ -1,0 +1,122 @@
+"""`fringescan bench spacetime`: time per frame of the space-time fusion and its accuracy, beside pycpd.
+
+Scene: the synthetic moving face of ``fringescan.core.temporal`` (exact truth and true correspondences),
+ray-cast on a ``--size`` stereo pair with the focal length chosen so that one frame holds about 150k
+dense points (both cameras together), read noise 0.15 mm along the rays.  Printed per frame: time per
+stage, registration RMS against the true correspondences, RMS distance to the true surface for the
+spatial input and the fused output.  Then the registration alone on one subsample, ours against pycpd
+(dense M x N matrix; only a few thousand points are feasible): time and error.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+TARGET_POINTS = 150_000
+FACE_AREA_MM2 = 21_700.0      # projected area of the synthetic face at 700 mm (measured)
+
+
+def _rms(a) -> float:
+    a = np.asarray(a, np.float64)
+    return float(np.sqrt(np.mean(a * a))) if a.size else float("nan")
+
+
+def run(args: argparse.Namespace) -> None:
+    from types import SimpleNamespace
+
+    from fringescan.core.cpd import CPDOptions, register, voxel_subsample
+    from fringescan.core.records import PointCloud
+    from fringescan.core.rig import CameraModel, Rig
+    from fringescan.core.temporal import (SyntheticCamera, SyntheticFace, normal_map, surface_distance,
+                                          synthetic_frame)
+    from fringescan.spacetime import TemporalFuser
+
+    w, h = (int(v) for v in args.size)
+    frames = max(int(args.frames), 2)
+    focal = 700.0 * np.sqrt(TARGET_POINTS / 2 / FACE_AREA_MM2)
+    cams = SyntheticCamera.pair(size=(w, h), focal_px=focal, toe_deg=14.7)
+    K = cams["left"].K
+    rig = Rig(CameraModel(K, np.zeros(5), (w, h)), CameraModel(K, np.zeros(5), (w, h)), np.eye(3),
+              -cams["right"].centre)
+    face = SyntheticFace()
+    print(f"scene: synthetic moving face (yaw {face.yaw_deg_per_frame} deg/frame, expression "
+          f"{face.expression_mm} mm), cameras {w}x{h}, f = {focal:.0f} px, noise 0.15 mm, seed {args.seed}")
+
+    t0 = time.perf_counter()
+    synth = [synthetic_frame(face, cams, i, noise_mm=0.15, seed=args.seed) for i in range(frames + 1)]
+    print(f"rendered {frames + 1} frames in {time.perf_counter() - t0:.1f} s (not counted)")
+
+    fuser = TemporalFuser(rig, window=3)
+    # warm-up on frame 0 compiles the numba kernels (cached on disk afterwards)
+    t0 = time.perf_counter()
+    for fr in synth[:1]:
+        pts = np.concatenate([m.xyz[m.valid] for m in fr.maps.values()])
+        fuser.push(SimpleNamespace(index=fr.index, cloud=PointCloud(pts, np.zeros(pts.shape, np.uint8)),
+                                   maps=fr.maps))
+    print(f"frame 0 (first, K=1, includes kernel compilation on a fresh checkout): "
+          f"{1000 * (time.perf_counter() - t0):.0f} ms")
+    totals = []
+    for fr in synth[1:]:
+        pts = np.concatenate([m.xyz[m.valid] for m in fr.maps.values()])
+        res = SimpleNamespace(index=fr.index, cloud=PointCloud(pts, np.zeros(pts.shape, np.uint8)),
+                              maps=fr.maps)
+        t0 = time.perf_counter()
+        out = fuser.push(res)
+        total_ms = 1000 * (time.perf_counter() - t0)
+        totals.append(total_ms)
+        rep = fuser.last
+        prev = synth[fr.index - 1]
+        ab = np.concatenate([prev.truth_ab[c][prev.maps[c].valid] for c in prev.maps])
+        p0, p1 = face.surface(ab[:, 0], ab[:, 1], prev.t), face.surface(ab[:, 0], ab[:, 1], fr.t)
+        reg_rms = _rms(np.linalg.norm(rep.registration.field(p0) - p1, axis=1)) if rep.registration else np.nan
+        motion = _rms(np.linalg.norm(p1 - p0, axis=1))
+        sp = _rms(surface_distance(face, pts, fr.t))
+        fu = _rms(surface_distance(face, out.points, fr.t))
+        stages = " ".join(f"{k}={v:.0f}" for k, v in rep.timings_ms.items() if k != "total")
+        print(f"frame {fr.index}: {len(pts)} pts in, {len(out)} out, K used {rep.frames_used}: "
+              f"{total_ms:.0f} ms [{stages}] | registration RMS {reg_rms:.3f} mm (true motion RMS "
+              f"{motion:.2f} mm) | RMS to surface: spatial {sp:.3f} mm, fused {fu:.3f} mm "
+              f"({fu / sp:.2f}x) {'; '.join(rep.warnings)}", flush=True)
+    print(f"time per frame (K=3, {len(synth[-1].maps['left'].valid.nonzero()[0]) * 2 // 1000}k points): "
+          f"median {np.median(totals):.0f} ms, max {np.max(totals):.0f} ms")
+
+    # --- registration alone, same subsample: ours vs pycpd ------------------------------------------
+    def sample(fr, count, seed):
+        P, N, AB = [], [], []
+        for cam, m in fr.maps.items():
+            n = normal_map(m.xyz, m.valid)
+            ok = m.valid & np.all(np.isfinite(n), axis=2)
+            P.append(m.xyz[ok]), N.append(n[ok]), AB.append(fr.truth_ab[cam][ok])
+        P, N, AB = (np.concatenate(a).astype(np.float64) for a in (P, N, AB))
+        sel = voxel_subsample(P, count, seed=seed)
+        return P[sel], N[sel], AB[sel]
+
+    count = 1500
+    a, b = synth[0], synth[1]
+    src, _, ab = sample(a, count, args.seed)
+    dst, nrm, _ = sample(b, count, args.seed + 1)
+    true_disp = face.surface(ab[:, 0], ab[:, 1], b.t) - face.surface(ab[:, 0], ab[:, 1], a.t)
+    want = src + true_disp
+    print(f"registration of one {len(src)}-point subsample onto a {len(dst)}-point one "
+          f"(true motion RMS {_rms(np.linalg.norm(true_disp, axis=1)):.2f} mm), error at the source points:")
+    opts = CPDOptions()
+    for name, kw in (("ours, point-to-plane (used)", dict(target_normals=nrm)), ("ours, isotropic CPD", {})):
+        t0 = time.perf_counter()
+        r = register(src, dst, opts, **kw)
+        dt = time.perf_counter() - t0
+        err = _rms(np.linalg.norm(r.moved - want, axis=1))
+        print(f"  {name:30s} {dt:7.2f} s  RMS {err:.3f} mm  ({r.iterations} iterations)")
+    try:
+        from pycpd import DeformableRegistration
+    except ImportError:
+        print("  pycpd not installed (pip install pycpd): skipped")
+        return
+    t0 = time.perf_counter()
+    reg = DeformableRegistration(X=dst, Y=src, alpha=opts.lam, beta=opts.beta_mm, max_iterations=100)
+    moved, _ = reg.register()
+    dt = time.perf_counter() - t0
+    print(f"  {'pycpd deformable (dense)':30s} {dt:7.2f} s  RMS {_rms(np.linalg.norm(moved - want, axis=1)):.3f} mm "
+          f"({reg.iteration} iterations)")
+    print("  probreg: not installed (no wheel; builds from source in about 4 min): not compared")
