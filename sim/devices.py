@@ -15,7 +15,6 @@ as the renderer draws; ``realtime=True`` paces it to the host clock (never faste
 """
 from __future__ import annotations
 
-import contextlib
 import threading
 import time
 from dataclasses import dataclass
@@ -237,11 +236,7 @@ class SimCameraPair:
                     # A standard pattern goes by name (the renderer's exact fringe profile, the one
                     # pattern_image draws); a loaded one as the image itself.
                     shown = pattern if pattern in PATTERN_NAMES else self.projector.image(pattern)
-                    # Make the simulator's GL context current for the draw (and restore the previous
-                    # one after): a projector window in the same process makes its own current.
-                    ctx = getattr(self.renderer, "ctx", None)
-                    with ctx if ctx is not None else contextlib.nullcontext():
-                        views = self.renderer.render_images(t_frames, shown)
+                    views = self.renderer.render_images(t_frames, shown)
                     self.renders += 1
                     if len(self._cache) > 8:
                         self._cache.pop(next(iter(self._cache)))

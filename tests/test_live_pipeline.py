@@ -269,17 +269,22 @@ def test_hardware_triggered_cameras_expose_on_the_projector_sync(delay_s, latenc
     assert (c.triplets_accepted, c.discarded_torn) == ((4, 0) if clean else (0, 4))
 
 
-def test_simulated_scan_after_a_projector_window_in_the_same_process():
-    """A projector window makes its GL context current; the simulator must still draw into its own."""
+def test_simulated_scans_before_during_and_after_a_projector_window_in_the_same_process():
+    """A projector window has its own GL context; the simulator's renders stay right around it."""
     from fringescan.drivers.projector import WindowProjector
 
-    with WindowProjector(headless=True) as projector:
-        projector.show("pos")
-        devices = _devices(seed=6)
+    def scan(seed):
+        devices = _devices(seed=seed)
         try:
-            report = Scanner(devices, CaptureConfig(worker="thread")).run(frames=2)
+            c = Scanner(devices, CaptureConfig(worker="thread")).run(frames=2).counters
         finally:
             devices.close()
+        return c.triplets_accepted, c.discarded_torn
+
+    assert scan(6) == (2, 0)
+    with WindowProjector(headless=True) as projector:
+        projector.show("pos")
+        assert scan(7) == (2, 0)
         projector.show("neg")  # and the window still draws
         assert projector.read_back().std() > 50
-    assert report.counters.triplets_accepted == 2 and report.counters.discarded_torn == 0
+    assert scan(8) == (2, 0)
