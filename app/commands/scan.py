@@ -1,8 +1,9 @@
 """`fringescan scan`: drive the projector and both cameras, reconstruct live, stream to Rerun.
 
 With no hardware configured (``--backend sim``, the default) it scans the simulated rig (a moving
-head unless ``--scene`` says otherwise). Rerun options follow ``rr.script_add_args``; with none
-and no display it serves gRPC on this machine and prints the URL (see `fringescan.viewer`).
+head unless ``--scene`` says otherwise). Rerun options follow ``rr.script_add_args``; with none it
+spawns a viewer where there is a display, else saves ``fringescan-DATE.rrd`` here and prints the
+path; ``--serve`` serves gRPC on 127.0.0.1 instead (see `fringescan.viewer`).
 """
 from __future__ import annotations
 
