@@ -19,8 +19,7 @@ _PLY_TYPES = {
 def _atomic_write(path: Path, chunks: list[bytes]) -> None:
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "wb") as f:
-        for c in chunks:
-            f.write(c)
+        f.writelines(chunks)
     os.replace(tmp, path)
 
 
@@ -84,7 +83,7 @@ def read_ply(path: str | os.PathLike) -> PointCloud:
         raise ValueError(f"{path}: PLY format {fmt!r} not supported (binary_little_endian or ascii)")
     if not elements or elements[0][0] != "vertex":
         raise ValueError(f"{path}: PLY file has no vertex element first")
-    name, count, props = elements[0]
+    _, count, props = elements[0]
     if any(t is None for _, t in props):
         raise ValueError(f"{path}: list properties on vertices are not supported")
     dtype = np.dtype([(n, t) for n, t in props])

@@ -14,12 +14,17 @@ import numpy as np
 
 from .core.axis import ProjectorAxis, estimate_axis, link_fringe_curves
 from .core.dense import DenseOptions, half_period_phase, match_dense, smooth_disparity
-from .core.fringes import fringe_maps, find_crossings, sine_lut_from_response
+from .core.fringes import find_crossings, fringe_maps, sine_lut_from_response
 from .core.fusion import fuse_maps, left_right_consistent, remove_outliers
 from .core.localize import region_of_interest
 from .core.matching import MatchOptions, match_crossings
 from .core.records import DenseMaps, PointCloud, StereoFrame
-from .core.rectify import Rectification, compute_rectification, rectified_valid, rectify_image
+from .core.rectify import (
+    Rectification,
+    compute_rectification,
+    rectified_valid,
+    rectify_image,
+)
 from .core.rig import Rig
 
 
@@ -156,9 +161,9 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     """
     o = options or ReconstructionOptions()
     if not isinstance(rig, Rig):
-        raise ValueError(f"rig must be a Rig, got {type(rig).__name__}")
+        raise TypeError(f"rig must be a Rig, got {type(rig).__name__}")
     if not isinstance(frame, StereoFrame):
-        raise ValueError(f"frame must be a StereoFrame, got {type(frame).__name__}")
+        raise TypeError(f"frame must be a StereoFrame, got {type(frame).__name__}")
     for cam, tri in (("left", frame.left), ("right", frame.right)):
         want = getattr(rig, cam).size
         if tri.size != want:
@@ -184,7 +189,7 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     clock.lap("rectify")
     fms, regions = {}, {}
     for cam in ("left", "right"):
-        r, inside = views[cam]
+        r = views[cam][0]
         fm = fringe_maps(r["pos"], r["neg"], r["white"], sine_lut)
         fms[cam] = fm
     clock.lap("phase")

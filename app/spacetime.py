@@ -53,7 +53,7 @@ class TemporalOptions:
     cpd, superres : options of the two stages.
     """
 
-    registration_points: int = 3000
+    registration_points: int = 2000
     min_agreement: float = 0.6
     gate_sigmas: float = 4.0
     min_gate_mm: float = 1.0
@@ -88,6 +88,8 @@ class FusionReport:
     noise_mm : robust range noise of the new frame per camera, mm.
     kept : share of the new frame's valid pixels that passed its own outlier test, per camera.
     maps : {"left", "right"}: the fused DenseMaps on each camera's HR grid (``scale`` times finer).
+    grids : {"left", "right"}: ((u0, v0), scale) of each HR grid: HR pixel (i, j) is camera pixel
+        ``u = u0 + (j + 0.5) / scale - 0.5``, ``v = v0 + (i + 0.5) / scale - 0.5``.
     timings_ms : per stage.  warnings : what went wrong, in words.
     """
 
@@ -99,6 +101,7 @@ class FusionReport:
     noise_mm: dict[str, float] = field(default_factory=dict)
     kept: dict[str, float] = field(default_factory=dict)
     maps: dict[str, DenseMaps] = field(default_factory=dict)
+    grids: dict[str, tuple[tuple[float, float], float]] = field(default_factory=dict)
     timings_ms: dict[str, float] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
 
@@ -313,15 +316,21 @@ class TemporalFuser:
                 wts.append(w)
                 used = max(used, age + 1)
             uv, vals, wts = np.concatenate(uv), np.concatenate(vals), np.concatenate(wts)
+            # the HR grid covers what earlier frames saw beyond the newest frame's extent (face border)
+            hgt, wid = maps[cam].valid.shape
+            fin = np.all(np.isfinite(uv), axis=1) & (wts > 0)
+            lo = np.maximum(np.floor(uv[fin].min(0)) - 2, 0).astype(int)
+            hi = np.minimum(np.ceil(uv[fin].max(0)) + 3, [wid, hgt]).astype(int)
+            box = (int(lo[0]), int(lo[1]), int(hi[0] - lo[0]), int(hi[1] - lo[1]))
             # X, Y, Z of a camera's map are one range per pixel ray (every dense point, and every
             # registered sample at its projected position, lies on its ray): super-resolve the range and
             # rebuild X, Y, Z on the HR rays -- a third of the unknowns, and points stay on their rays
             centre32 = self.centres[cam].astype(np.float32)
             rng_s = np.linalg.norm(vals[:, :3] - centre32, axis=1, keepdims=True)
             eps = np.array([max(report.noise_mm[cam], opt.min_noise_mm)], np.float32)
-            sr = super_resolve(uv, rng_s, wts, c["box"], eps, opt.superres)
+            sr = super_resolve(uv, rng_s, wts, box, eps, opt.superres)
             # texture: the robust shift-and-add start is enough (it is looked at, not measured)
-            tex = super_resolve(uv, vals[:, 3:], wts, c["box"], np.full(3, eps_tex, np.float32),
+            tex = super_resolve(uv, vals[:, 3:], wts, box, np.full(3, eps_tex, np.float32),
                                 dataclasses.replace(opt.superres, iterations=0, robust_passes=0))
             valid = sr.valid & np.isfinite(sr.image[0]) & np.all(np.isfinite(tex.image), axis=0)
             gu, gv = sr.camera_coords()
@@ -332,6 +341,7 @@ class TemporalFuser:
             tex_hr = np.clip(np.rint(np.moveaxis(tex.image, 0, -1)), 0, 255)
             tex_hr = np.where(valid[..., None], tex_hr, 0).astype(np.uint8)
             report.maps[cam] = DenseMaps(xyz=xyz_hr, texture=tex_hr, valid=valid)
+            report.grids[cam] = (sr.origin, sr.scale)
             out_pts.append(xyz_hr[valid])
             out_col.append(tex_hr[valid])
             out_src.append(np.full(int(valid.sum()), CAMERAS.index(cam), np.uint8))

@@ -41,14 +41,14 @@ class CPDOptions:
     workers : threads for k-d tree queries (-1: all cores).
     """
 
-    beta_mm: float = 30.0
-    lam: float = 20.0
+    beta_mm: float = 50.0
+    lam: float = 1.0
     outlier_weight: float = 0.1
     rigid_iterations: int = 25
     nonrigid_iterations: int = 30
     tol_mm: float = 3e-3
     neighbours: int = 10
-    landmarks: int = 100
+    landmarks: int = 60
     max_motion_mm: float = 8.0
     min_sigma_mm: float = 0.05
     tangential_weight: float = 0.05

@@ -36,7 +36,7 @@ class DenseOptions:
 
     peak_sine: float = 0.9
     max_gap_factor: float = 2.5
-    smooth_radius_px: tuple[int, int] = (5, 4)
+    smooth_radius_px: tuple[int, int] = (6, 5)
     smooth_order: int = 2
     edge_px: float = 1.5
     min_weight: float = 0.1
@@ -377,7 +377,7 @@ def _smooth_kernel(d, wt, todo, ry, rx, edge, order, out):
     for y in range(h):
         for x in range(w):
             c = d[y, x]
-            if c != c or not todo[y, x]:
+            if np.isnan(c) or not todo[y, x]:
                 continue
             A[:, :] = 0.0
             rhs[:] = 0.0
@@ -386,7 +386,7 @@ def _smooth_kernel(d, wt, todo, ry, rx, edge, order, out):
                 dy = float(yy - y)
                 for xx in range(max(0, x - rx), min(w, x + rx + 1)):
                     v = d[yy, xx]
-                    if v != v:
+                    if np.isnan(v):
                         continue
                     dx = float(xx - x)
                     # edge-aware: a neighbour beyond the slope-tolerant threshold is another surface
@@ -493,7 +493,6 @@ def smooth_disparity(disparity: np.ndarray, weight: np.ndarray, radius_px: tuple
     Rv = np.empty((len(exps),) + d.shape)
     for i, e in enumerate(exps):
         cv2.sepFilter2D(qv, cv2.CV_64F, ux ** e[0], uy ** e[1], dst=Rv[i], borderType=cv2.BORDER_CONSTANT)
-    nb = len(exps)
     idx = np.array([[need.index((ea[0] + eb[0], ea[1] + eb[1])) for eb in exps] for ea in exps], np.int64)
     _solve_kernel(Mom, idx, Rv, valid, d, out)
     # where the window straddles a depth edge the fit drifts from the data: refit those pixels with

@@ -80,8 +80,16 @@ def _maps_kernel(p, n, w, g_tab, s_tab, use_lut, diff, sine, mod):
                 sine[y, x] = 0.0
                 continue
             if use_lut:
-                g = (c - a) / two
-                v = np.interp(g, g_tab, s_tab)
+                # tables resampled on a uniform grid of g in [0, 1]: an index, not a search
+                g = (c - a) / two * (g_tab.size - 1)
+                if g <= 0:
+                    v = s_tab[0]
+                elif g >= g_tab.size - 1:
+                    v = s_tab[-1]
+                else:
+                    i = int(g)
+                    f = g - i
+                    v = s_tab[i] * (1 - f) + s_tab[i + 1] * f
             else:
                 v = d / two
             sine[y, x] = min(max(v, -1.0), 1.0)
@@ -100,7 +108,11 @@ def fringe_maps(pos: np.ndarray, neg: np.ndarray, white: np.ndarray,
     diff = np.empty(p.shape, np.float32)
     sine = np.empty(p.shape, np.float32)
     mod = np.empty(p.shape, np.float32)
-    g_tab, s_tab = sine_lut if sine_lut is not None else (np.zeros(2), np.zeros(2))
+    if sine_lut is not None:
+        grid = np.linspace(0.0, 1.0, 8193)
+        g_tab, s_tab = grid, np.interp(grid, np.asarray(sine_lut[0], np.float64), np.asarray(sine_lut[1], np.float64))
+    else:
+        g_tab, s_tab = np.zeros(2), np.zeros(2)
     _maps_kernel(p, n, w, np.asarray(g_tab, np.float64), np.asarray(s_tab, np.float64), sine_lut is not None,
                  diff, sine, mod)
     return FringeMaps(diff=diff, sine=sine, modulation=mod, white=w)

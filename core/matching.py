@@ -7,6 +7,7 @@ left unmatched (occluded, out of view, or a false crossing) costs a fixed occlus
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numba
@@ -18,6 +19,10 @@ from .fringes import Crossings
 # descriptor: wide enough that smooth texture still tells a fringe from its neighbour one period away
 _OFFSETS_X = np.array([-4.0, -2.0, -1.0, 0.0, 1.0, 2.0, 4.0], np.float32)
 _OFFSETS_Y = np.array([-5.0, 0.0, 5.0], np.float32)
+# the close-up descriptor of the final pass: differences of foreshortening between the views grow
+# with the span, so once the alignment is known a short span keeps more true matches
+_NEAR_X = np.array([-1.0, -0.5, 0.0, 0.5, 1.0], np.float32)
+_NEAR_Y = np.array([-2.0, 0.0, 2.0], np.float32)
 
 
 @dataclass(frozen=True)
@@ -137,21 +142,23 @@ def _descriptor_kernel(img, mask, x, rows, hw, ox, oy, out):
 
 
 def texture_descriptors(white: np.ndarray, c: Crossings, widths: np.ndarray,
-                        mask: np.ndarray | None = None) -> np.ndarray:
+                        mask: np.ndarray | None = None, near: bool = False) -> np.ndarray:
     """(N, K) float32 gain-normalised samples of the white image around each crossing.
 
     Samples sit at multiples of the local half-period across the fringe and a few rows along it, so
     the descriptor is the same in both views whatever the fringe width and the camera gain; wide
     enough that smooth texture still tells a fringe from the one a period away.  Samples off
     ``mask`` (the object's lit region) or the image are NaN and left out of the comparison.
+    near : the short-span descriptor (for matching once the alignment is known).
     """
-    out = np.empty((len(c), _OFFSETS_X.size * _OFFSETS_Y.size), np.float32)
+    ox, oy = (_NEAR_X, _NEAR_Y) if near else (_OFFSETS_X, _OFFSETS_Y)
+    out = np.empty((len(c), ox.size * oy.size), np.float32)
     if len(c) == 0:
         return out
     hw = np.maximum(np.asarray(widths, np.float64), 1.0)
     m = np.ones(white.shape, np.bool_) if mask is None else np.asarray(mask, np.bool_)
     return _descriptor_kernel(np.asarray(white, np.float32), m, c.x, c.rows.astype(np.float64), hw,
-                              _OFFSETS_X.astype(np.float64), _OFFSETS_Y.astype(np.float64), out)
+                              ox.astype(np.float64), oy.astype(np.float64), out)
 
 
 @numba.njit(cache=True)
@@ -194,7 +201,7 @@ def _dp_rows(lx, lp, lrs, lw, lgl, lgr, lf, rx, rp, rrs, rw, rgl, rgr, rf, prior
                     nq = 0
                     for q in range(k):
                         dq = lf[a, q] - rf[b, q]
-                        if dq == dq:  # both samples on the object
+                        if not np.isnan(dq):  # both samples on the object
                             tc += abs(dq)
                             nq += 1
                     c = min(tc / max(nq, 1) / tex_s, 3.0)
@@ -240,11 +247,12 @@ def _dp_rows(lx, lp, lrs, lw, lgl, lgr, lf, rx, rp, rrs, rw, rgl, rgr, rf, prior
 
 
 def crossing_features(left: Crossings, right: Crossings, white_left: np.ndarray, white_right: np.ndarray,
-                      masks: tuple[np.ndarray, np.ndarray] | None = None):
+                      masks: tuple[np.ndarray, np.ndarray] | None = None, near: bool = False):
     """(left widths, left descriptors, right widths, right descriptors) for :func:`match_rows`."""
     lw, rw = local_widths(left), local_widths(right)
     ml, mr = masks if masks is not None else (None, None)
-    return lw, texture_descriptors(white_left, left, lw, ml), rw, texture_descriptors(white_right, right, rw, mr)
+    return (lw, texture_descriptors(white_left, left, lw, ml, near), rw,
+            texture_descriptors(white_right, right, rw, mr, near))
 
 
 def match_rows(left: Crossings, right: Crossings, white_left: np.ndarray, white_right: np.ndarray,
@@ -342,7 +350,7 @@ def _curve_prior_kernel(order, labels, rows, disp, x, rr, min_votes, out):
             cnt = 0
             while q < e and rows[order[q]] <= y + r:
                 v = disp[order[q]]
-                if v == v and cnt < buf.size:
+                if not np.isnan(v) and cnt < buf.size:
                     buf[cnt] = v
                     cnt += 1
                 q += 1
@@ -379,9 +387,11 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
                     window_widths: float = 3.0, masks: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Match change-overs in three passes, coarse rows first, then every row near what they agree on.
 
-    1. Every few rows (about ``coarse_rows`` rows in all) with the full disparity range.
+    1. Every few rows (about ``coarse_rows`` rows in all) with the full disparity range and the
+       wide texture descriptor.
     2. Every row, each crossing searched within ``window_widths`` local half-periods of the
-       disparity its coarse neighbours agree on (the median), with that position as a prior cost.
+       disparity its fringe curve agrees on (the median over a long stretch of the curve), with
+       that position as a prior cost and the close-up descriptor.
     3. A match further than half a half-period from the median of its own neighbours is dropped.
     masks : optional (left, right) (H, W) bool regions of interest for the texture descriptors.
     Returns (N_left,) int64 partner index in ``right`` or -1.
@@ -411,8 +421,12 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
     dp = left.x - prior
     lo[has] = dp[has] - window_widths * hw[has]
     hi[has] = dp[has] + window_widths * hw[has]
-    m2 = match_rows(left, right, white_left, white_right, o, prior_x_right=prior, disparity_window_px=(lo, hi),
-                    features=feats)
+    # the final pass follows the prior: close-up texture, and a row's end skips cost as much as
+    # interior ones again (the prior, not the skip price, now keeps runs from slipping)
+    near = crossing_features(left, right, white_left, white_right, masks, near=True)
+    o2 = dataclasses.replace(o, edge_skip_fraction=1.0)
+    m2 = match_rows(left, right, white_left, white_right, o2, prior_x_right=prior, disparity_window_px=(lo, hi),
+                    features=near)
     prior2 = disparity_prior(left, right, m2, labels, cols_radius_widths=0.75, widths=feats[0])
     ok = m2 >= 0
     xr = right.x[np.maximum(m2, 0)]

@@ -133,7 +133,7 @@ def compute_rectification(rig: Rig, size: tuple[int, int] | None = None) -> Rect
     size : (width, height) of the rectified images; defaults to the left camera's size.
     """
     if not isinstance(rig, Rig):
-        raise ValueError(f"rig must be a fringescan.core.rig.Rig, got {type(rig).__name__}")
+        raise TypeError(f"rig must be a fringescan.core.rig.Rig, got {type(rig).__name__}")
     size = tuple(int(v) for v in (size or rig.left.size))
     if len(size) != 2 or min(size) <= 0:
         raise ValueError(f"size must be (width, height) > 0, got {size}")

@@ -37,8 +37,8 @@ class SuperResOptions:
     robust_passes : Cauchy reweightings of the shift-and-add start (0: plain weighted mean).
     """
 
-    scale: float = 2.0
-    iterations: int = 12
+    scale: float = 1.5
+    iterations: int = 8
     lam: float = 0.3
     alpha: float = 0.7
     radius: int = 1

@@ -215,7 +215,7 @@ def score_against_truth(points: np.ndarray, truth, index: int) -> tuple[Score, d
         c, r = scene["sphere"]["centre"], scene["sphere"]["radius_mm"]
         d = sphere_distances(pts, c, r)
         if len(pts) > 10:
-            fc, fr, frms = fit_sphere(pts)
+            _, fr, frms = fit_sphere(pts)
             extras.update(fitted_radius_mm=fr, radius_error_mm=fr - r, fit_rms_mm=frms)
         return score_distances(d, signed=True), extras
     v, f = truth.mesh(index)

@@ -7,7 +7,7 @@ import pytest
 from fringescan.core.cpd import CPDOptions, DisplacementField, farthest_point_sample, register, voxel_subsample
 from fringescan.core.temporal import SyntheticFace, normal_map, synthetic_frame
 
-from spacetime_helpers import pair
+from test_spacetime_helpers import pair
 
 
 def rms(d):

@@ -3,10 +3,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from fringescan.core.axis import estimate_axis, fit_plane, link_fringe_curves
 from fringescan.core.dense import DenseOptions, half_period_phase, smooth_disparity
-from fringescan.core.fringes import Crossings, fringe_maps, find_crossings, sine_lut_from_response
+from fringescan.core.fringes import (
+    Crossings,
+    find_crossings,
+    fringe_maps,
+    sine_lut_from_response,
+)
 from fringescan.core.matching import MatchOptions, match_crossings, match_rows
 from fringescan.core.mesh import grid_mesh
 from fringescan.core.triangulate import triangulate_rays
@@ -180,7 +184,7 @@ def test_axis_from_planes_through_a_known_line(seed):
     # the estimated line passes through the true one
     v = axis.point - p_true
     assert np.linalg.norm(v - (v @ d_true) * d_true) < 1.0
-    n, off, rms = fit_plane(pts[0])
+    n, _, rms = fit_plane(pts[0])
     assert rms < 0.05 and abs(n @ d_true) < 1e-3
 
 

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from fringescan.core.mesh import grid_mesh
 from fringescan.core.records import PointCloud, StereoFrame, Triplet
 from fringescan.export import read_ply, write_mesh_ply, write_obj, write_ply

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from fringescan.core.records import StereoFrame, Triplet
 from fringescan.core.rectify import compute_rectification
 from fringescan.reconstruction import ReconstructionOptions, reconstruct_frame
@@ -42,7 +41,7 @@ def test_sphere_analytic_radius_and_axis(radius, seed):
     P = res.cloud.points.astype(np.float64)
     d = sph.distance(P)
     assert np.sqrt(np.mean(d ** 2)) < 0.12
-    c, r, rms = fit_sphere(P)
+    _, r, _ = fit_sphere(P)
     assert abs(r - radius) < 0.15
     # fringe planes of a curved object pin down the projector's vertical axis
     assert res.axis is not None
@@ -131,7 +130,11 @@ def _sim_session(tmp_path, scene, size, seed, **kw):
 @pytest.mark.parametrize("scene, seed, period", [("plane", 0, 12.0), ("sphere", 1, 16.0), ("head", 2, 12.0)])
 def test_simulated_scenes_against_truth(tmp_path, scene, seed, period):
     from fringescan.session import SessionReader
-    from fringescan.sim.metrics import completeness, score_against_truth, visible_lit_truth_points
+    from fringescan.sim.metrics import (
+        completeness,
+        score_against_truth,
+        visible_lit_truth_points,
+    )
     from fringescan.sim.truth import Truth
 
     session, truth_dir = _sim_session(tmp_path, scene, (480, 360), seed, period_camera_px=period)

@@ -9,7 +9,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-
 from fringescan.core.records import StereoFrame, Triplet
 from fringescan.core.rig import CameraModel, Rig
 

@@ -8,7 +8,7 @@ from fringescan.core.records import PointCloud
 from fringescan.core.temporal import SyntheticFace, surface_distance, synthetic_frame
 from fringescan.spacetime import TemporalFuser, TemporalOptions
 
-from spacetime_helpers import frames, pair, result_of, rig_for, static_face
+from test_spacetime_helpers import frames, pair, result_of, rig_for, static_face
 
 
 def rms(d):
@@ -86,9 +86,7 @@ def test_hole_of_the_newest_frame_is_filled_from_earlier_frames():
     assert hole.sum() > 200
     hr = fuser.last.maps["left"]
     # HR pixel of each hole pixel: the fused map's grid is `scale` times finer, offset by the crop box
-    vs, us = np.nonzero(full)
-    v0, u0 = max(vs.min() - 2, 0), max(us.min() - 2, 0)
-    s = fuser.options.superres.scale
+    (u0, v0), s = fuser.last.grids["left"]
     hv, hu = np.nonzero(hole)
     i = np.clip(np.rint((hv - v0 + 0.5) * s - 0.5).astype(int), 0, hr.valid.shape[0] - 1)
     j = np.clip(np.rint((hu - u0 + 0.5) * s - 0.5).astype(int), 0, hr.valid.shape[1] - 1)
@@ -113,3 +111,33 @@ def test_push_never_raises_on_bad_results_and_validates_construction():
         TemporalFuser("rig.json", window=3)
     with pytest.raises(ValueError, match="min_agreement"):
         TemporalOptions(min_agreement=2.0)
+
+
+@pytest.mark.parametrize("seed,side", [(5, 1.0), (6, -1.0)])
+def test_region_occluded_in_the_newest_frame_is_completed_while_the_face_moves(seed, side):
+    from fringescan.core.records import DenseMaps
+    from fringescan.core.temporal import completeness
+
+    cams = pair()
+    face = SyntheticFace(yaw_deg_per_frame=1.0, expression_mm=0.5)
+    fuser = TemporalFuser(rig_for(cams), window=3)
+    seen = []
+    for i in range(3):
+        fr = synthetic_frame(face, cams, i, noise_mm=0.15, seed=seed)
+        seen += [fr.truth_ab[c][fr.maps[c].valid] for c in cams]
+        if i == 2:   # both cameras lose one cheek (as behind an occluder) in the newest frame
+            maps = {}
+            for c, m in fr.maps.items():
+                lost = side * fr.truth_ab[c][..., 0] > 12.0
+                valid = m.valid & ~lost
+                maps[c] = DenseMaps(np.where(valid[..., None], m.xyz, np.nan), m.texture, valid)
+            fr.maps.update(maps)
+        res = result_of(fr)
+        out = fuser.push(res)
+    ab = np.concatenate(seen)
+    c_spatial = completeness(face, res.cloud.points, fr.t, ab)
+    c_fused = completeness(face, out.points, fr.t, ab)
+    assert c_fused >= c_spatial + 0.05, (c_fused, c_spatial)
+    filled = out.points[surface_distance(face, out.points, fr.t) < 10]
+    assert rms(surface_distance(face, filled, fr.t)) < 0.2
+    assert np.percentile(surface_distance(face, out.points, fr.t), 99.5) < 1.0

@@ -24,6 +24,66 @@ def _rms(a) -> float:
 
 
 def run(args: argparse.Namespace) -> None:
+    _synthetic(args)
+    _simulated(args)
+
+
+def _simulated(args: argparse.Namespace) -> None:
+    """The simulator's moving head through the real spatial pipeline, scored against its truth."""
+    import tempfile
+    from types import SimpleNamespace
+
+    from scipy.spatial import cKDTree
+
+    try:
+        from fringescan.reconstruction import reconstruct_frame
+        from fringescan.session import SessionReader
+        from fringescan.sim import simulate
+        from fringescan.sim.metrics import completeness, score_against_truth, visible_lit_truth_points
+        from fringescan.sim.truth import Truth
+    except ImportError as exc:
+        print(f"simulator or reconstruction not available ({exc}): simulated part skipped")
+        return
+    from fringescan.spacetime import TemporalFuser
+
+    frames = max(int(args.frames), 2) + 1
+    w, h = (int(v) for v in args.size)
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        session = simulate("moving-head", tmp, frames=frames, size=(w, h), seed=args.seed)
+        print(f"\nsimulated moving-head, {frames} frames {w}x{h}, seed {args.seed}: "
+              f"{time.perf_counter() - t0:.0f} s (not counted)")
+        reader = SessionReader(session)
+        truth = Truth(f"{tmp}/truth")
+        fuser = TemporalFuser(reader.rig, window=3)
+        prev_pts = None
+        for frame in reader:
+            res = reconstruct_frame(reader.rig, frame)
+            t0 = time.perf_counter()
+            out = fuser.push(res)
+            ms = 1000 * (time.perf_counter() - t0)
+            rep = fuser.last
+            i = frame.index
+            s_sp, _ = score_against_truth(res.cloud.points, truth, i)
+            s_fu, _ = score_against_truth(out.points, truth, i)
+            surf = visible_lit_truth_points(truth, i)
+            line = (f"frame {i}: {len(res.cloud)} spatial pts, {len(out)} fused, K used {rep.frames_used}, "
+                    f"{ms:.0f} ms | mean/RMS to truth mesh: spatial {s_sp.mean:.4f}/{s_sp.rms:.4f} mm, "
+                    f"fused {s_fu.mean:.4f}/{s_fu.rms:.4f} mm | completeness (1 mm) "
+                    f"{100 * completeness(res.cloud.points, surf):.1f}% -> {100 * completeness(out.points, surf):.1f}%")
+            if rep.registration is not None and prev_pts is not None:
+                v0, _ = truth.mesh(i - 1)
+                v1, _ = truth.mesh(i)
+                d, _ = cKDTree(prev_pts[::5]).query(v0, distance_upper_bound=2.0)
+                sel = np.isfinite(d)      # truth vertices the previous frame observed
+                err = _rms(np.linalg.norm(rep.registration.field(v0[sel]) - v1[sel], axis=1))
+                line += (f" | registration RMS {err:.3f} mm vs true correspondences "
+                         f"(motion RMS {_rms(np.linalg.norm(v1[sel] - v0[sel], axis=1)):.2f} mm)")
+            prev_pts = np.concatenate([m.xyz[m.valid] for m in res.maps.values()]) if res.maps else None
+            print(line + ("; " + "; ".join(rep.warnings) if rep.warnings else ""), flush=True)
+
+
+def _synthetic(args: argparse.Namespace) -> None:
     from types import SimpleNamespace
 
     from fringescan.core.cpd import CPDOptions, register, voxel_subsample

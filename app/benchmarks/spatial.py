@@ -3,6 +3,7 @@ sessions, next to OpenCV's StereoSGBM on the same rectified images with the same
 from __future__ import annotations
 
 import argparse
+import os
 import tempfile
 import time
 import tracemalloc
@@ -37,7 +38,6 @@ def sgbm_points(result, frame, rig, num_disp_px: int | None = None) -> tuple[np.
     """StereoSGBM on the same rectified positive-fringe images, restricted to the region our pipeline
     reconstructed (its left map's valid pixels); returns (points (N, 3) mm, milliseconds)."""
     import cv2
-
     from fringescan.core.fringes import gray
     from fringescan.core.rectify import rectify_image
 
@@ -70,13 +70,18 @@ def run(args: argparse.Namespace) -> None:
 
     from fringescan.reconstruction import reconstruct_frame
     from fringescan.session import SessionReader
-    from fringescan.sim.metrics import completeness, score_against_truth, visible_lit_truth_points
+    from fringescan.sim.metrics import (
+        completeness,
+        score_against_truth,
+        visible_lit_truth_points,
+    )
     from fringescan.sim.truth import Truth
 
     size = tuple(args.size)
     frames = max(1, int(args.frames))
     cases = [c for c in CASES if not getattr(args, "cases", None) or c[0] in args.cases]
-    print(f"spatial reconstruction, {size[0]}x{size[1]}, {frames} frame(s) per case, seed {args.seed}")
+    print(f"spatial reconstruction, {size[0]}x{size[1]}, {frames} frame(s) per case, seed {args.seed}; "
+          f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (wall times are inflated by it)")
     with tempfile.TemporaryDirectory(prefix="fringescan-bench-") as tmp:
         for name, scene, kw in cases:
             out = Path(tmp) / name
@@ -89,8 +94,12 @@ def run(args: argparse.Namespace) -> None:
             stage_ms: dict[str, list[float]] = {}
             for index in reader.indices:
                 frame = reader.read_frame(index)
-                tracemalloc.start()
+                res = reconstruct_frame(reader.rig, frame, session_meta=reader.meta)  # timed run
+                cpu0 = time.process_time()
                 res = reconstruct_frame(reader.rig, frame, session_meta=reader.meta)
+                cpu_ms = 1e3 * (time.process_time() - cpu0)
+                tracemalloc.start()
+                reconstruct_frame(reader.rig, frame, session_meta=reader.meta)  # memory run (tracing slows it)
                 _, peak = tracemalloc.get_traced_memory()
                 tracemalloc.stop()
                 for k, v in res.timings_ms.items():
@@ -106,7 +115,8 @@ def run(args: argparse.Namespace) -> None:
                 print(f"[{name}] frame {index}: sparse {len(res.sparse)}, dense {len(res.cloud)} "
                       f"(dense/sparse {res.dense_to_sparse_ratio:.1f}); simulated in {sim_s:.1f} s")
                 print(f"  ours  : {score.line()}  signed {score.signed_mean:+.4f}  completeness "
-                      f"{100 * comp:.2f}%  {res.timings_ms['total']:.0f} ms  peak numpy mem {peak / 2**20:.0f} MiB")
+                      f"{100 * comp:.2f}%  {res.timings_ms['total']:.0f} ms wall, {cpu_ms:.0f} ms CPU  "
+                      f"peak numpy mem {peak / 2**20:.0f} MiB")
                 print(f"  sparse: {sparse_score.line()}")
                 if extras:
                     print("  sphere: " + ", ".join(f"{k} {v:+.4f}" for k, v in extras.items()))

@@ -33,12 +33,11 @@ def run(args: argparse.Namespace) -> int:
     import logging
     from pathlib import Path
 
-    from tqdm import tqdm
-
     from fringescan.core.mesh import grid_mesh
     from fringescan.export import write_mesh_ply, write_obj, write_ply
     from fringescan.reconstruction import ReconstructionOptions, reconstruct_frame
     from fringescan.session import SessionReader
+    from tqdm import tqdm
 
     log = logging.getLogger("fringescan.reconstruct")
     if args.temporal < 1:

@@ -1,4 +1,4 @@
-"""Shared synthetic setup of the space-time tests: a small stereo pair watching the synthetic face."""
+"""Shared synthetic setup of the space-time tests (no tests here): a small stereo pair watching the synthetic face."""
 from __future__ import annotations
 
 from types import SimpleNamespace
