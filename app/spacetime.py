@@ -48,6 +48,8 @@ class TemporalOptions:
     age_decay : weight of a sample per frame of age (1: all frames of the window count alike).
     bias_px : width (camera pixels) of the smooth range correction of registered frames against the
         newest one (0: none); residuals beyond ``bias_clip_mm`` do not enter it.
+    fill_margin_px : a hole-filling sample within this many camera pixels of the newest frame's data must
+        lie within that data's local range envelope (else it is across a depth discontinuity).
     min_noise_mm : floor on the noise scale handed to the super-resolution (below it the L1 prior would
         flatten real detail).
     cpd, superres : options of the two stages.
@@ -61,6 +63,7 @@ class TemporalOptions:
     texture_eps: float = 3.0
     age_decay: float = 1.0
     bias_px: float = 8.0
+    fill_margin_px: int = 3
     min_noise_mm: float = 0.05
     bias_clip_mm: float = 2.0
     cpd: CPDOptions = field(default_factory=CPDOptions)
@@ -239,7 +242,9 @@ class TemporalFuser:
             gate = max(opt.min_gate_mm, opt.gate_sigmas * noise)
             keep = valid & (np.abs(rng_map - ref) <= gate)    # NaN ref (sparse support) fails: dropped
             H = self._grid_projection(cam, m, report)
+            lo, hi = _range_envelope(ref, opt.fill_margin_px)
             cams[cam] = dict(box=(u0, v0, u1 - u0, v1 - v0), ref=ref, gate=gate, keep=keep, H=H,
+                             ref_lo=lo, ref_hi=hi,
                              xyz=xyz, tex=m.texture[v0:v1, u0:u1], valid=valid)
             report.noise_mm[cam] = noise
             report.kept[cam] = float(keep.sum() / max(valid.sum(), 1))
@@ -309,6 +314,12 @@ class TemporalFuser:
                     prng = prng - bias
                     p = p - ray * (bias / np.maximum(prng + bias, 1e-6))[:, None]
                 w = np.where(np.isfinite(refv), np.abs(prng - refv) <= c["gate"] + 0.25 * slope, True)
+                # a sample that fills a hole must not sit beside the newest frame's data at another depth:
+                # that is a depth discontinuity (nose side, face border), where filling makes flying points
+                lo_v, _ = _sample_reference(c["ref_lo"], puv[:, 0] - u0, puv[:, 1] - v0)
+                hi_v, _ = _sample_reference(c["ref_hi"], puv[:, 0] - u0, puv[:, 1] - v0)
+                beside = ~np.isfinite(refv) & np.isfinite(lo_v)
+                w &= ~(beside & ((prng < lo_v - c["gate"]) | (prng > hi_v + c["gate"])))
                 w &= np.all(np.isfinite(puv), axis=1)
                 w = w.astype(np.float32) * opt.age_decay ** age
                 uv.append(puv)
@@ -398,6 +409,20 @@ def _smooth_bias(residual: np.ndarray, u: np.ndarray, v: np.ndarray, shape: tupl
     out = field[iv, iu].astype(np.float32)
     out[~(np.isfinite(u) & np.isfinite(v))] = 0.0
     return out
+
+
+def _range_envelope(ref: np.ndarray, radius: int) -> tuple[np.ndarray, np.ndarray]:
+    """Local min and max of a range map (NaN: none) over a (2 radius + 1)^2 window; NaN where the
+    window holds no finite value."""
+    import cv2
+
+    k = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
+    fin = np.isfinite(ref)
+    lo = cv2.erode(np.where(fin, ref, np.inf).astype(np.float32), k)
+    hi = cv2.dilate(np.where(fin, ref, -np.inf).astype(np.float32), k)
+    lo[~np.isfinite(lo)] = np.nan
+    hi[~np.isfinite(hi)] = np.nan
+    return lo, hi
 
 
 def _noise_mm(rng_map: np.ndarray) -> float | None:

@@ -33,6 +33,9 @@ class MatchOptions:
     edge_skip_fraction : the cost of one left unmatched before the first or after the last match of
         a row (out of the other camera's view), as a fraction of ``occlusion_cost``.
     texture_scale : mean absolute difference of gain-normalised white samples that costs 1.
+    coarse_texture_scale : the same for the first (coarse, wide-descriptor) pass, which fixes the
+        alignment of whole rows: texture is the only thing that tells a fringe from the one a period
+        away on a large surface, so it weighs more there.
     width_scale : |log| ratio of local fringe widths that costs 1.
     prior_scale : cost 1 at this distance (in local half-periods) from a prior right position.
     disparity_range_px : (min, max) allowed ``x_left - x_right`` in rectified pixels.
@@ -41,12 +44,13 @@ class MatchOptions:
     occlusion_cost: float = 1.0
     edge_skip_fraction: float = 0.8
     texture_scale: float = 0.06
+    coarse_texture_scale: float = 0.035
     width_scale: float = 0.7
     prior_scale: float = 0.5
     disparity_range_px: tuple[float, float] = (-1e9, 1e9)
 
     def __post_init__(self) -> None:
-        for name in ("occlusion_cost", "texture_scale", "width_scale", "prior_scale"):
+        for name in ("occlusion_cost", "texture_scale", "coarse_texture_scale", "width_scale", "prior_scale"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"MatchOptions.{name} must be > 0, got {getattr(self, name)}")
         lo, hi = self.disparity_range_px
@@ -404,9 +408,10 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
     step = max(1, h // max(1, coarse_rows))
     coarse = np.arange(step // 2, h, step)
     feats = crossing_features(left, right, white_left, white_right, masks)
-    m1 = match_rows(left, right, white_left, white_right, o, rows=coarse, features=feats)
+    o1 = dataclasses.replace(o, texture_scale=o.coarse_texture_scale)
+    m1 = match_rows(left, right, white_left, white_right, o1, rows=coarse, features=feats)
     if (m1 >= 0).sum() < 20:
-        return match_rows(left, right, white_left, white_right, o, features=feats)
+        return match_rows(left, right, white_left, white_right, o1, features=feats)
     # a long stretch of the fringe curve votes: a run of rows that slipped by a period together is
     # outvoted by the rest of the curve (the median of a smooth trend is its middle value)
     prior = disparity_prior(left, right, m1, labels, rows_radius=max(3 * step + 1, h // 8), widths=feats[0])

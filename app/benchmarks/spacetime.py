@@ -25,11 +25,13 @@ def _rms(a) -> float:
 
 def run(args: argparse.Namespace) -> None:
     _synthetic(args)
-    _simulated(args)
+    for scene in ("moving-head", "head"):
+        _simulated(args, scene)
 
 
-def _simulated(args: argparse.Namespace) -> None:
-    """The simulator's moving head through the real spatial pipeline, scored against its truth."""
+def _simulated(args: argparse.Namespace, scene: str) -> None:
+    """A simulated scene through the real spatial pipeline, scored against its truth (the static "head"
+    gives the noise figure: same surface every frame, fresh camera noise)."""
     import tempfile
     from types import SimpleNamespace
 
@@ -50,8 +52,8 @@ def _simulated(args: argparse.Namespace) -> None:
     w, h = (int(v) for v in args.size)
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        session = simulate("moving-head", tmp, frames=frames, size=(w, h), seed=args.seed)
-        print(f"\nsimulated moving-head, {frames} frames {w}x{h}, seed {args.seed}: "
+        session = simulate(scene, tmp, frames=frames, size=(w, h), seed=args.seed)
+        print(f"\nsimulated {scene}, {frames} frames {w}x{h}, seed {args.seed}: "
               f"{time.perf_counter() - t0:.0f} s (not counted)")
         reader = SessionReader(session)
         truth = Truth(f"{tmp}/truth")
@@ -69,7 +71,7 @@ def _simulated(args: argparse.Namespace) -> None:
             surf = visible_lit_truth_points(truth, i)
             line = (f"frame {i}: {len(res.cloud)} spatial pts, {len(out)} fused, K used {rep.frames_used}, "
                     f"{ms:.0f} ms | mean/RMS to truth mesh: spatial {s_sp.mean:.4f}/{s_sp.rms:.4f} mm, "
-                    f"fused {s_fu.mean:.4f}/{s_fu.rms:.4f} mm | completeness (1 mm) "
+                    f"fused {s_fu.mean:.4f}/{s_fu.rms:.4f} mm (RMS {s_fu.rms / s_sp.rms:.2f}x) | completeness (1 mm) "
                     f"{100 * completeness(res.cloud.points, surf):.1f}% -> {100 * completeness(out.points, surf):.1f}%")
             if rep.registration is not None and prev_pts is not None:
                 v0, _ = truth.mesh(i - 1)
