@@ -36,7 +36,8 @@ def run(args: argparse.Namespace) -> int:
     from fringescan.core.mesh import grid_mesh
     from fringescan.export import write_mesh_ply, write_obj, write_ply
     from fringescan.reconstruction import ReconstructionOptions, reconstruct_frame
-    from fringescan.session import SessionReader
+    from fringescan.core.records import PointCloud
+    from fringescan.session import SessionError, SessionReader
     from tqdm import tqdm
 
     log = logging.getLogger("fringescan.reconstruct")
@@ -55,10 +56,16 @@ def run(args: argparse.Namespace) -> int:
         fuser = TemporalFuser(reader.rig, window=args.temporal)
     options = ReconstructionOptions(use_face=not args.no_face)
     indices = _frame_range(args.frames, list(reader.indices))
-    failed = []
+    failed, unreadable = [], []
     bar = tqdm(indices, desc="reconstruct", unit="frame")
     for index in bar:
-        frame = reader.read_frame(index)
+        try:
+            frame = reader.read_frame(index)
+        except SessionError as exc:  # one bad file costs its frame, not the session
+            log.warning("frame %06d not reconstructed: %s", index, exc)
+            unreadable.append(index)
+            write_ply(out / f"cloud_{index:06d}.ply", PointCloud.empty())
+            continue
         result = reconstruct_frame(reader.rig, frame, options, session_meta=reader.meta)
         for w in result.warnings:
             log.warning(w)
@@ -84,4 +91,8 @@ def run(args: argparse.Namespace) -> int:
         log.warning("frames with no reconstruction (empty clouds written): %s",
                     ", ".join(f"{i:06d}" for i in failed))
     print(f"wrote {len(indices)} clouds to {out}" + (f" ({len(failed)} empty)" if failed else ""))
+    if unreadable:
+        log.error("unreadable frames (empty clouds written, see the warnings above): %s",
+                  ", ".join(f"{i:06d}" for i in unreadable))
+        return 1
     return 0
