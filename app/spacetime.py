@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .core.cpd import CPDOptions, CPDResult, DisplacementField, register, voxel_subsample
+from .core.cpd import CPDOptions, CPDResult, register, voxel_subsample
 from .core.records import DenseMaps, PointCloud
 from .core.rig import Rig
 from .core.superres import SuperResOptions, super_resolve
@@ -48,6 +48,11 @@ class TemporalOptions:
     age_decay : weight of a sample per frame of age (1: all frames of the window count alike).
     bias_px : width (camera pixels) of the smooth range correction of registered frames against the
         newest one (0: none); residuals beyond ``bias_clip_mm`` do not enter it.
+    temporal_gate_mm : floor of the gate for registered earlier samples against the newest frame, mm
+        (their gate is ``max(temporal_gate_mm, gate_sigmas * noise)``: tighter than the frame's own).
+    fill_max_spread_mm : an earlier frame fills the newest frame's holes only if its registered samples
+        agree with the newest frame to this robust spread (MAD; or twice the frame's noise if larger), mm;
+        and only as far as the range correction (``bias_px``) reaches from the newest frame's data.
     fill_margin_px : a hole-filling sample within this many camera pixels of the newest frame's data must
         lie within that data's local range envelope (else it is across a depth discontinuity).
     min_noise_mm : floor on the noise scale handed to the super-resolution (below it the L1 prior would
@@ -62,6 +67,8 @@ class TemporalOptions:
     median_radius: int = 2
     texture_eps: float = 3.0
     age_decay: float = 1.0
+    temporal_gate_mm: float = 0.3
+    fill_max_spread_mm: float = 0.15
     bias_px: float = 8.0
     fill_margin_px: int = 3
     min_noise_mm: float = 0.05
@@ -90,6 +97,8 @@ class FusionReport:
     agreement : share of registered points agreeing with the new frame.
     noise_mm : robust range noise of the new frame per camera, mm.
     kept : share of the new frame's valid pixels that passed its own outlier test, per camera.
+    spread_mm : per camera, the robust spread of each earlier frame's registered samples against the new
+        frame (newest first), mm.
     maps : {"left", "right"}: the fused DenseMaps on each camera's HR grid (``scale`` times finer).
     grids : {"left", "right"}: ((u0, v0), scale) of each HR grid: HR pixel (i, j) is camera pixel
         ``u = u0 + (j + 0.5) / scale - 0.5``, ``v = v0 + (i + 0.5) / scale - 0.5``.
@@ -103,6 +112,7 @@ class FusionReport:
     agreement: float | None = None
     noise_mm: dict[str, float] = field(default_factory=dict)
     kept: dict[str, float] = field(default_factory=dict)
+    spread_mm: dict[str, list[float]] = field(default_factory=dict)
     maps: dict[str, DenseMaps] = field(default_factory=dict)
     grids: dict[str, tuple[tuple[float, float], float]] = field(default_factory=dict)
     timings_ms: dict[str, float] = field(default_factory=dict)
@@ -306,14 +316,23 @@ class TemporalFuser:
                 ray = p - self.centres[cam].astype(np.float32)
                 prng = np.linalg.norm(ray, axis=1)
                 refv, slope = _sample_reference(c["ref"], puv[:, 0] - u0, puv[:, 1] - v0)
+                corrected = np.ones(len(p), bool)
                 if opt.bias_px > 0:
                     # what the sparse registration left: a smooth range offset against the newest frame,
                     # measured densely and removed along each camera ray
-                    bias = _smooth_bias(prng - refv, puv[:, 0] - u0, puv[:, 1] - v0, c["ref"].shape,
-                                        opt.bias_px, opt.bias_clip_mm)
+                    bias, corrected = _smooth_bias(prng - refv, puv[:, 0] - u0, puv[:, 1] - v0,
+                                                   c["ref"].shape, opt.bias_px, opt.bias_clip_mm)
                     prng = prng - bias
                     p = p - ray * (bias / np.maximum(prng + bias, 1e-6))[:, None]
-                w = np.where(np.isfinite(refv), np.abs(prng - refv) <= c["gate"] + 0.25 * slope, True)
+                resid = prng - refv
+                fin = np.isfinite(resid)
+                spread = float(1.4826 * np.median(np.abs(resid[fin]))) if fin.sum() >= 16 else np.inf
+                report.spread_mm.setdefault(cam, []).append(spread)
+                tgate = max(opt.temporal_gate_mm, opt.gate_sigmas * report.noise_mm[cam])
+                # a hole is filled only by a well-registered frame, and only as far as the range correction
+                # measured against the newest frame reaches (beyond it the motion field is extrapolated)
+                w = np.where(fin, np.abs(resid) <= tgate + 0.25 * slope,
+                             (spread <= max(opt.fill_max_spread_mm, 2.0 * report.noise_mm[cam])) & corrected)
                 # a sample that fills a hole must not sit beside the newest frame's data at another depth:
                 # that is a depth discontinuity (nose side, face border), where filling makes flying points
                 lo_v, _ = _sample_reference(c["ref_lo"], puv[:, 0] - u0, puv[:, 1] - v0)
@@ -392,7 +411,8 @@ class TemporalFuser:
 def _smooth_bias(residual: np.ndarray, u: np.ndarray, v: np.ndarray, shape: tuple[int, int],
                  sigma_px: float, clip_mm: float) -> np.ndarray:
     """Low-pass of scattered range residuals (normalised Gaussian convolution on the crop grid), read back
-    at each sample; 0 where no residual is near.  residual, u, v : (N,) (NaN residual: no reference)."""
+    at each sample (0 where no residual is near), and whether a residual was near.
+    residual, u, v : (N,) (NaN residual: no reference)."""
     import cv2
 
     h, w = shape
@@ -405,10 +425,12 @@ def _smooth_bias(residual: np.ndarray, u: np.ndarray, v: np.ndarray, shape: tupl
     k = int(2 * np.ceil(3 * sigma_px) + 1)
     num = cv2.GaussianBlur(num, (k, k), sigma_px)
     den = cv2.GaussianBlur(den, (k, k), sigma_px)
-    field = np.where(den > 0.05, num / np.maximum(den, 1e-6), 0.0)
+    near = den > 0.05
+    field = np.where(near, num / np.maximum(den, 1e-6), 0.0)
+    inside = np.isfinite(u) & np.isfinite(v) & (u > -0.5) & (u < w - 0.5) & (v > -0.5) & (v < h - 0.5)
     out = field[iv, iu].astype(np.float32)
-    out[~(np.isfinite(u) & np.isfinite(v))] = 0.0
-    return out
+    out[~inside] = 0.0
+    return out, near[iv, iu] & inside
 
 
 def _range_envelope(ref: np.ndarray, radius: int) -> tuple[np.ndarray, np.ndarray]:

@@ -71,12 +71,10 @@ class HalfPeriodPhase:
 
 
 @numba.njit(cache=True)
-def _pava(v, w):
-    # weighted isotonic (non-decreasing) regression, pool-adjacent-violators, in place
+def _pava(v, w, val, wt, cnt):
+    # weighted isotonic (non-decreasing) regression, pool-adjacent-violators, in place;
+    # val, wt, cnt : scratch at least v.size long (no allocation per half-period)
     n = v.size
-    val = np.empty(n)
-    wt = np.empty(n)
-    cnt = np.empty(n, np.int64)
     k = 0
     for i in range(n):
         val[k] = v[i]
@@ -96,12 +94,20 @@ def _pava(v, w):
             i += 1
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, parallel=True)
 def _phase_kernel(sine, mod, x, pol, rs, peak, gap_factor, min_w, min_mod, psi, seg, wgt, side):
+    # rows are independent: each thread keeps its own scratch, one allocation per row
     h, w = sine.shape
-    gaps = np.empty(w, np.float64)
-    for y in range(h):
+    for y in numba.prange(h):
         a0, a1 = rs[y], rs[y + 1]
+        gaps = np.empty(max(a1 - a0, 1), np.float64)
+        s_b = np.empty(w + 1)
+        v_b = np.empty(w + 1)
+        wt_b = np.empty(w + 1)
+        rel_b = np.empty(w + 1, np.bool_)
+        pv_b = np.empty(w + 1)
+        pw_b = np.empty(w + 1)
+        pc_b = np.empty(w + 1, np.int64)
         if a1 - a0 < 2:
             continue
         ng = 0
@@ -123,7 +129,7 @@ def _phase_kernel(sine, mod, x, pol, rs, peak, gap_factor, min_w, min_mod, psi, 
             if p1 < p0:
                 continue
             n = p1 - p0 + 1
-            s = np.empty(n)
+            s = s_b[:n]
             for i in range(n):
                 s[i] = min(max(lobe * sine[y, p0 + i], 0.0), 1.0)
             # the peak: the pixel of highest |sin|
@@ -152,9 +158,9 @@ def _phase_kernel(sine, mod, x, pol, rs, peak, gap_factor, min_w, min_mod, psi, 
             while i2 < n - 1 and s[i2 + 1] >= peak:
                 i2 += 1
             split = 0.5 * (i1 + i2)
-            v = np.empty(n)
-            wt = np.empty(n)
-            reliable = np.zeros(n, np.bool_)
+            v = v_b[:n]
+            wt = wt_b[:n]
+            reliable = rel_b[:n]
             for i in range(n):
                 asn = np.arcsin(s[i])
                 v[i] = asn if i < split or (i == split and p0 + i - xa < xb - p0 - i) else np.pi - asn
@@ -182,7 +188,7 @@ def _phase_kernel(sine, mod, x, pol, rs, peak, gap_factor, min_w, min_mod, psi, 
                     v[q] = vl + t * (vr - vl)
                     wt[q] = max(min_w, 1.0 - peak * peak)
                 i = j
-            _pava(v, wt)
+            _pava(v, wt, pv_b, pw_b, pc_b)
             closed[a - a0] = True
             for i in range(n):
                 psi[y, p0 + i] = min(max(v[i], 0.0), np.pi)
@@ -294,12 +300,18 @@ def _collect(y, j, start, xb, rs_b, psi_b, seg_b, side_b, sx, sv):
     return k
 
 
-@numba.njit(cache=True)
-def _match_kernel(psi_a, seg_a, side_a, rs_a, xb_cross, rs_b, psi_b, seg_b, side_b, match, out_x):
+@numba.njit(cache=True, parallel=True)
+def _match_kernel(psi_a, seg_a, side_a, rs_a, xb_cross, rs_b, psi_b, seg_b, side_b, match, wgt_a, wgt_b,
+                  out_x, out_w):
+    # rows are independent (each thread has its own sample buffers); every output pixel is written
     h, w = psi_a.shape
-    sx = np.empty(4 * w + 8)
-    sv = np.empty(4 * w + 8)
-    for y in range(h):
+    wb = psi_b.shape[1]
+    for y in numba.prange(h):
+        sx = np.empty(4 * w + 8)
+        sv = np.empty(4 * w + 8)
+        for x in range(w):
+            out_x[y, x] = np.nan
+            out_w[y, x] = 0.0
         x = 0
         while x < w:
             a = seg_a[y, x]
@@ -331,9 +343,17 @@ def _match_kernel(psi_a, seg_a, side_a, rs_a, xb_cross, rs_b, psi_b, seg_b, side
                     hi = lo + 1
                     if sv[hi] > sv[lo]:
                         f = min(max((t - sv[lo]) / (sv[hi] - sv[lo]), 0.0), 1.0)
-                        out_x[y, x] = sx[lo] + f * (sx[hi] - sx[lo])
+                        xm = sx[lo] + f * (sx[hi] - sx[lo])
                     else:
-                        out_x[y, x] = 0.5 * (sx[lo] + sx[hi])
+                        xm = 0.5 * (sx[lo] + sx[hi])
+                    out_x[y, x] = xm
+                    # confidence combining both views' phase conditioning, the partner's taken at
+                    # the nearest pixel of the matched column
+                    qb = min(max(int(np.rint(xm)), 0), wb - 1) if np.isfinite(xm) else 0
+                    wa_ = wgt_a[y, x]
+                    wb_ = wgt_b[y, qb]
+                    if wa_ > 0 and wb_ > 0 and np.isfinite(xm):
+                        out_w[y, x] = 1.0 / (1.0 / max(wa_, 1e-6) + 1.0 / max(wb_, 1e-6))
                 x += 1
     return out_x
 
@@ -348,33 +368,31 @@ def match_dense(phase_a: HalfPeriodPhase, crossings_a: Crossings, crossings_b: C
     confidence combining both views' phase conditioning.
     """
     h, w = phase_a.psi.shape
-    out_x = np.full((h, w), np.nan)
-    out_w = np.zeros((h, w), np.float32)
+    out_x = np.empty((h, w))
+    out_w = np.empty((h, w), np.float32)
     side_a = phase_a.side if phase_a.side is not None else np.zeros(phase_a.psi.shape, np.int8)
     side_b = phase_b.side if phase_b.side is not None else np.zeros(phase_b.psi.shape, np.int8)
     _match_kernel(phase_a.psi, phase_a.segment, side_a, crossings_a.row_start, crossings_b.x,
-                  crossings_b.row_start, phase_b.psi, phase_b.segment, side_b, match_ab, out_x)
-    # partner confidence sampled at the matched column (nearest pixel)
-    ok = np.isfinite(out_x)
-    ys, xs = np.nonzero(ok)
-    xb = np.clip(np.rint(out_x[ok]).astype(np.int64), 0, phase_b.weight.shape[1] - 1)
-    wb = phase_b.weight[ys, xb]
-    wa = phase_a.weight[ys, xs]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        out_w[ys, xs] = np.where((wa > 0) & (wb > 0), 1.0 / (1.0 / np.maximum(wa, 1e-6) + 1.0 / np.maximum(wb, 1e-6)), 0.0)
+                  crossings_b.row_start, phase_b.psi, phase_b.segment, side_b, match_ab, phase_a.weight,
+                  phase_b.weight, out_x, out_w)
     return out_x, out_w
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, parallel=True)
 def _smooth_kernel(d, wt, todo, ry, rx, edge, order, out):
     # weighted least squares of a local polynomial (order 1: plane, 2: quadric) in a window;
-    # the fitted value at the centre replaces the pixel
+    # the fitted value at the centre replaces the pixel.  Rows are independent (each thread keeps
+    # its own scratch); only the pixels in ``todo`` are refitted
     h, w = d.shape
     nb = 3 if order == 1 else 6
-    A = np.zeros((nb, nb))
-    rhs = np.zeros(nb)
-    phi = np.zeros(nb)
-    for y in range(h):
+    for y in numba.prange(h):
+        A = np.zeros((nb, nb))
+        rhs = np.zeros(nb)
+        phi = np.zeros(nb)
+        L = np.zeros((nb, nb))
+        inv = np.zeros(nb)
+        z = np.zeros(nb)
+        bsol = np.zeros(nb)
         for x in range(w):
             c = d[y, x]
             if np.isnan(c) or not todo[y, x]:
@@ -412,7 +430,6 @@ def _smooth_kernel(d, wt, todo, ry, rx, edge, order, out):
                 continue
             m = nb if cnt >= 3 * nb else (3 if cnt >= 9 else 1)
             # Cholesky solve of the m x m normal equations (symmetric, upper triangle filled)
-            L = np.zeros((m, m))
             okc = True
             for i in range(m):
                 for j in range(i + 1):
@@ -424,25 +441,24 @@ def _smooth_kernel(d, wt, todo, ry, rx, edge, order, out):
                             okc = False
                             break
                         L[i, i] = np.sqrt(sacc)
+                        inv[i] = 1.0 / L[i, i]
                     else:
-                        L[i, j] = sacc / L[j, j]
+                        L[i, j] = sacc * inv[j]
                 if not okc:
                     break
             if not okc:
                 out[y, x] = rhs[0] / A[0, 0]
                 continue
-            z = np.zeros(m)
             for i in range(m):
                 sacc = rhs[i]
                 for k in range(i):
                     sacc -= L[i, k] * z[k]
-                z[i] = sacc / L[i, i]
-            bsol = np.zeros(m)
+                z[i] = sacc * inv[i]
             for i in range(m - 1, -1, -1):
                 sacc = z[i]
                 for k in range(i + 1, m):
                     sacc -= L[k, i] * bsol[k]
-                bsol[i] = sacc / L[i, i]
+                bsol[i] = sacc * inv[i]
             out[y, x] = bsol[0]
     return out
 
@@ -478,23 +494,30 @@ def smooth_disparity(disparity: np.ndarray, weight: np.ndarray, radius_px: tuple
     jump[:-1, :] |= dy
     if not weighted:
         return _smooth_unweighted(d, valid, jump, np.asarray(weight, np.float64), ry, rx, edge_px, order)
-    q = np.where(valid & ~jump, np.asarray(weight, np.float64), 0.0)
-    v = np.where(valid, d, 0.0)
-    # normal equations of the weighted fit at every pixel at once: each entry is a correlation of
-    # the weights (or weighted values) with a separable kernel u_x^a u_y^b
-    ux = np.arange(-rx, rx + 1, dtype=np.float64)
-    uy = np.arange(-ry, ry + 1, dtype=np.float64)
+    q = np.where(valid & ~jump, np.asarray(weight, np.float32), np.float32(0))
+    # the fit is linear and holds a constant term: fitting d - c0 and adding c0 back is exact, and
+    # keeps the float32 moments' magnitudes small; coordinates scaled to [-1, 1] keep the normal
+    # equations well conditioned, so float32 correlations (twice as fast) lose no precision
+    c0 = float(np.median(d[valid]))
+    v = np.where(valid, (d - c0).astype(np.float32), np.float32(0))
+    sx, sy = 1.0 / max(rx, 1), 1.0 / max(ry, 1)
+    ux = np.arange(-rx, rx + 1, dtype=np.float64) * sx
+    uy = np.arange(-ry, ry + 1, dtype=np.float64) * sy
     exps = _EXPS[:3] if order == 1 else _EXPS
     need = sorted({(ea[0] + eb[0], ea[1] + eb[1]) for ea in exps for eb in exps})
-    Mom = np.empty((len(need),) + d.shape)
+    Mom = np.empty((len(need),) + d.shape, np.float32)
     for i, ab in enumerate(need):
-        cv2.sepFilter2D(q, cv2.CV_64F, ux ** ab[0], uy ** ab[1], dst=Mom[i], borderType=cv2.BORDER_CONSTANT)
+        cv2.sepFilter2D(q, cv2.CV_32F, (ux ** ab[0]).astype(np.float32), (uy ** ab[1]).astype(np.float32),
+                        dst=Mom[i], borderType=cv2.BORDER_CONSTANT)
     qv = q * v
-    Rv = np.empty((len(exps),) + d.shape)
+    Rv = np.empty((len(exps),) + d.shape, np.float32)
     for i, e in enumerate(exps):
-        cv2.sepFilter2D(qv, cv2.CV_64F, ux ** e[0], uy ** e[1], dst=Rv[i], borderType=cv2.BORDER_CONSTANT)
+        cv2.sepFilter2D(qv, cv2.CV_32F, (ux ** e[0]).astype(np.float32), (uy ** e[1]).astype(np.float32),
+                        dst=Rv[i], borderType=cv2.BORDER_CONSTANT)
     idx = np.array([[need.index((ea[0] + eb[0], ea[1] + eb[1])) for eb in exps] for ea in exps], np.int64)
-    _solve_kernel(Mom, idx, Rv, valid, d, out)
+    # the Cholesky pivots scale with the squared basis scale: the same singularity test as unscaled
+    piv = np.array([(sx ** e[0] * sy ** e[1]) ** 2 for e in exps], np.float64) * 1e-6
+    _solve_kernel(Mom, idx, Rv, valid, piv, c0, out)
     # where the window straddles a depth edge the fit drifts from the data: refit those pixels with
     # the edge-aware kernel, which drops neighbours of another surface
     near_jump = cv2.dilate(jump.astype(np.uint8), np.ones((2 * ry + 1, 2 * rx + 1), np.uint8)).astype(bool)
@@ -528,19 +551,93 @@ def _smooth_unweighted(d, valid, jump, weight, ry, rx, edge_px, order):
 
 
 @numba.njit(cache=True)
-def _solve_kernel(Mom, idx, R, valid, d, out):
+def _centre6(a00, a01, a02, a03, a04, a05, a11, a12, a13, a14, a15, a22, a23, a24, a25, a33, a34, a35,
+             a44, a45, a55, r0, r1, r2, r3, r4, r5, p0, p1, p2, p3, p4, p5):
+    # Cholesky solve of the 6x6 normal equations written out (a quarter faster than loops); returns
+    # the fitted centre value b0, NaN when a pivot is below its limit p_i (caller drops parameters)
+    s = a00
+    if s <= p0: return np.nan
+    l00 = np.sqrt(s)
+    i0 = 1.0 / l00
+    l10 = (a01) * i0
+    s = a11 - l10 * l10
+    if s <= p1: return np.nan
+    l11 = np.sqrt(s)
+    i1 = 1.0 / l11
+    l20 = (a02) * i0
+    l21 = (a12 - l20 * l10) * i1
+    s = a22 - l20 * l20 - l21 * l21
+    if s <= p2: return np.nan
+    l22 = np.sqrt(s)
+    i2 = 1.0 / l22
+    l30 = (a03) * i0
+    l31 = (a13 - l30 * l10) * i1
+    l32 = (a23 - l30 * l20 - l31 * l21) * i2
+    s = a33 - l30 * l30 - l31 * l31 - l32 * l32
+    if s <= p3: return np.nan
+    l33 = np.sqrt(s)
+    i3 = 1.0 / l33
+    l40 = (a04) * i0
+    l41 = (a14 - l40 * l10) * i1
+    l42 = (a24 - l40 * l20 - l41 * l21) * i2
+    l43 = (a34 - l40 * l30 - l41 * l31 - l42 * l32) * i3
+    s = a44 - l40 * l40 - l41 * l41 - l42 * l42 - l43 * l43
+    if s <= p4: return np.nan
+    l44 = np.sqrt(s)
+    i4 = 1.0 / l44
+    l50 = (a05) * i0
+    l51 = (a15 - l50 * l10) * i1
+    l52 = (a25 - l50 * l20 - l51 * l21) * i2
+    l53 = (a35 - l50 * l30 - l51 * l31 - l52 * l32) * i3
+    l54 = (a45 - l50 * l40 - l51 * l41 - l52 * l42 - l53 * l43) * i4
+    s = a55 - l50 * l50 - l51 * l51 - l52 * l52 - l53 * l53 - l54 * l54
+    if s <= p5: return np.nan
+    l55 = np.sqrt(s)
+    i5 = 1.0 / l55
+    z0 = (r0) * i0
+    z1 = (r1 - l10 * z0) * i1
+    z2 = (r2 - l20 * z0 - l21 * z1) * i2
+    z3 = (r3 - l30 * z0 - l31 * z1 - l32 * z2) * i3
+    z4 = (r4 - l40 * z0 - l41 * z1 - l42 * z2 - l43 * z3) * i4
+    z5 = (r5 - l50 * z0 - l51 * z1 - l52 * z2 - l53 * z3 - l54 * z4) * i5
+    b5 = (z5) * i5
+    b4 = (z4 - l54 * b5) * i4
+    b3 = (z3 - l43 * b4 - l53 * b5) * i3
+    b2 = (z2 - l32 * b3 - l42 * b4 - l52 * b5) * i2
+    b1 = (z1 - l21 * b2 - l31 * b3 - l41 * b4 - l51 * b5) * i1
+    b0 = (z0 - l10 * b1 - l20 * b2 - l30 * b3 - l40 * b4 - l50 * b5) * i0
+    return b0
+
+
+@numba.njit(cache=True, parallel=True)
+def _solve_kernel(Mom, idx, R, valid, piv, c0, out):
+    # rows are independent: each thread solves its rows' pixels with its own scratch
     nb = idx.shape[0]
     h, w = valid.shape
-    L = np.zeros((nb, nb))
-    z = np.zeros(nb)
-    bsol = np.zeros(nb)
-    for y in range(h):
+    for y in numba.prange(h):
+        L = np.zeros((nb, nb))
+        inv = np.zeros(nb)
+        z = np.zeros(nb)
+        bsol = np.zeros(nb)
         for x in range(w):
             if not valid[y, x]:
                 continue
-            a00 = Mom[idx[0, 0], y, x]
+            a00 = np.float64(Mom[idx[0, 0], y, x])
             if a00 <= 0:
                 continue
+            if nb == 6:
+                b0 = _centre6(a00, Mom[idx[0, 1], y, x], Mom[idx[0, 2], y, x], Mom[idx[0, 3], y, x],
+                              Mom[idx[0, 4], y, x], Mom[idx[0, 5], y, x], Mom[idx[1, 1], y, x],
+                              Mom[idx[1, 2], y, x], Mom[idx[1, 3], y, x], Mom[idx[1, 4], y, x],
+                              Mom[idx[1, 5], y, x], Mom[idx[2, 2], y, x], Mom[idx[2, 3], y, x],
+                              Mom[idx[2, 4], y, x], Mom[idx[2, 5], y, x], Mom[idx[3, 3], y, x],
+                              Mom[idx[3, 4], y, x], Mom[idx[3, 5], y, x], Mom[idx[4, 4], y, x],
+                              Mom[idx[4, 5], y, x], Mom[idx[5, 5], y, x], R[0, y, x], R[1, y, x], R[2, y, x],
+                              R[3, y, x], R[4, y, x], R[5, y, x], piv[0] * a00, piv[1] * a00, piv[2] * a00,
+                              piv[3] * a00, piv[4] * a00, piv[5] * a00)
+                if not np.isnan(b0):
+                    out[y, x] = b0 + c0
+                    continue
             # fewer parameters where the window holds too little data for a quadric
             m = nb
             ok = False
@@ -548,16 +645,17 @@ def _solve_kernel(Mom, idx, R, valid, d, out):
                 ok = True
                 for i in range(m):
                     for j in range(i + 1):
-                        sacc = Mom[idx[j, i], y, x]
+                        sacc = np.float64(Mom[idx[j, i], y, x])
                         for k in range(j):
                             sacc -= L[i, k] * L[j, k]
                         if i == j:
-                            if sacc <= 1e-6 * a00:
+                            if sacc <= piv[i] * a00:
                                 ok = False
                                 break
                             L[i, i] = np.sqrt(sacc)
+                            inv[i] = 1.0 / L[i, i]  # divisions dominate a 6x6 solve: one per pivot
                         else:
-                            L[i, j] = sacc / L[j, j]
+                            L[i, j] = sacc * inv[j]
                     if not ok:
                         break
                 if not ok:
@@ -565,19 +663,19 @@ def _solve_kernel(Mom, idx, R, valid, d, out):
                     if m == 1:
                         break
             if not ok:
-                out[y, x] = R[0, y, x] / a00
+                out[y, x] = R[0, y, x] / a00 + c0
                 continue
             for i in range(m):
-                sacc = R[i, y, x]
+                sacc = np.float64(R[i, y, x])
                 for k in range(i):
                     sacc -= L[i, k] * z[k]
-                z[i] = sacc / L[i, i]
+                z[i] = sacc * inv[i]
             for i in range(m - 1, -1, -1):
                 sacc = z[i]
                 for k in range(i + 1, m):
                     sacc -= L[k, i] * bsol[k]
-                bsol[i] = sacc / L[i, i]
-            out[y, x] = bsol[0]
+                bsol[i] = sacc * inv[i]
+            out[y, x] = bsol[0] + c0
     return out
 
 

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import cv2
+import numba
 import numpy as np
 
 from .records import DenseMaps, PointCloud
@@ -52,29 +53,85 @@ def remove_outliers(disparity: np.ndarray, median_px: float = 1.0, edge_px: floa
     return d
 
 
+@numba.njit(cache=True, parallel=True)
+def _lr_kernel(d_a, d_b, sign, tol, ok):
+    h, w = d_a.shape
+    for y in numba.prange(h):
+        for x in range(w):
+            da = d_a[y, x]
+            ok[y, x] = False
+            if not np.isfinite(da):
+                continue
+            xb = int(np.rint(x + sign * da))
+            if 0 <= xb < w and abs(d_b[y, xb] - da) < tol:  # NaN partner: not confirmed
+                ok[y, x] = True
+    return ok
+
+
 def left_right_consistent(disp_left: np.ndarray, disp_right: np.ndarray, tol_px: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
     """Masks of the pixels whose disparity the other view confirms.
 
     disp_left : (H, W) ``x_left - x_right`` on the left grid; disp_right : (H, W) the same quantity
     on the right grid (NaN where invalid).  A left pixel x is confirmed when the right map at
-    ``x - d`` holds the same disparity within ``tol_px``, and symmetrically.  A half-period matched
-    to the wrong partner in one direction only fails this.  Returns (left_ok, right_ok) bools.
+    ``x - d`` (nearest pixel) holds the same disparity within ``tol_px``, and symmetrically.  A
+    half-period matched to the wrong partner in one direction only fails this.  Returns (left_ok,
+    right_ok) (H, W) bools.
     """
-    out = []
-    h, w = disp_left.shape
-    for d_a, d_b, sign in ((disp_left, disp_right, -1.0), (disp_right, disp_left, 1.0)):
-        ok = np.zeros((h, w), bool)
-        ys, xs = np.nonzero(np.isfinite(d_a))
-        if ys.size:
-            xb = np.rint(xs + sign * d_a[ys, xs]).astype(np.int64)
-            inside = (xb >= 0) & (xb < w)
-            db = np.full(ys.size, np.nan)
-            db[inside] = d_b[ys[inside], xb[inside]]
-            with np.errstate(invalid="ignore"):
-                agree = np.abs(db - d_a[ys, xs]) < tol_px
-            ok[ys[agree], xs[agree]] = True
-        out.append(ok)
-    return out[0], out[1]
+    dl = np.ascontiguousarray(disp_left, np.float64)
+    dr = np.ascontiguousarray(disp_right, np.float64)
+    if dl.shape != dr.shape or dl.ndim != 2:
+        raise ValueError(f"disp_left and disp_right must be the same (H, W) shape, got {dl.shape} and {dr.shape}")
+    ok_l = _lr_kernel(dl, dr, -1.0, float(tol_px), np.empty(dl.shape, np.bool_))
+    ok_r = _lr_kernel(dr, dl, 1.0, float(tol_px), np.empty(dl.shape, np.bool_))
+    return ok_l, ok_r
+
+
+@numba.njit(cache=True)
+def _row_counts(valid):
+    h, w = valid.shape
+    start = np.zeros(h + 1, np.int64)
+    for y in range(h):
+        c = 0
+        for x in range(w):
+            c += valid[y, x]
+        start[y + 1] = start[y] + c
+    return start
+
+
+@numba.njit(cache=True, parallel=True)
+def _fuse_kernel(valid, xyz_l, tex_l, disp_l, xyz_r, use_right, start, pts, cols, src):
+    h, w = valid.shape
+    for y in numba.prange(h):
+        n = start[y]
+        for x in range(w):
+            if not valid[y, x]:
+                continue
+            p0 = np.float64(xyz_l[y, x, 0])
+            p1 = np.float64(xyz_l[y, x, 1])
+            p2 = np.float64(xyz_l[y, x, 2])
+            s = 0
+            if use_right:
+                xr = x - disp_l[y, x]
+                if np.isfinite(xr):
+                    x0 = int(np.floor(xr))
+                    if x0 >= 0 and x0 + 1 < w:
+                        fx = xr - x0
+                        # the right map's point at the partner column, linear along the row
+                        r0 = xyz_r[y, x0, 0] * (1.0 - fx) + xyz_r[y, x0 + 1, 0] * fx
+                        r1 = xyz_r[y, x0, 1] * (1.0 - fx) + xyz_r[y, x0 + 1, 1] * fx
+                        r2 = xyz_r[y, x0, 2] * (1.0 - fx) + xyz_r[y, x0 + 1, 2] * fx
+                        if np.isfinite(r0) and np.isfinite(r1) and np.isfinite(r2):
+                            p0 = 0.5 * (p0 + r0)
+                            p1 = 0.5 * (p1 + r1)
+                            p2 = 0.5 * (p2 + r2)
+                            s = 2
+            pts[n, 0] = p0
+            pts[n, 1] = p1
+            pts[n, 2] = p2
+            for k in range(3):
+                cols[n, k] = tex_l[y, x, k]
+            src[n] = s
+            n += 1
 
 
 def fuse_maps(maps: dict[str, DenseMaps], disp_left: np.ndarray) -> PointCloud:
@@ -84,22 +141,25 @@ def fuse_maps(maps: dict[str, DenseMaps], disp_left: np.ndarray) -> PointCloud:
     (linear interpolation along the row) where the right map has one: the two rest on the same
     matches but were smoothed on different grids, so their mean is less noisy.
     maps : {"left": DenseMaps, "right": DenseMaps}.  disp_left : (H, W) left disparity, px.
-    Returns a PointCloud with ``source`` 0 (left map) or 2 (both maps averaged).
+    Returns a PointCloud (row-major pixel order) with ``source`` 0 (left map) or 2 (both maps averaged).
     """
     L = maps["left"]
-    ys, xs = np.nonzero(L.valid)
-    pts = L.xyz[ys, xs].astype(np.float64)
-    src = np.zeros(ys.size, np.uint8)
-    if "right" in maps and ys.size:
-        R = maps["right"]
-        w = L.valid.shape[1]
-        xr = xs - disp_left[ys, xs]
-        x0 = np.floor(np.nan_to_num(xr, nan=-1)).astype(np.int64)
-        ok = (x0 >= 0) & (x0 + 1 < w)
-        x0c = np.clip(x0, 0, w - 2)
-        fx = (xr - x0c)[:, None]
-        pr = R.xyz[ys, x0c] * (1 - fx) + R.xyz[ys, x0c + 1] * fx
-        ok &= np.all(np.isfinite(pr), axis=1)
-        pts[ok] = 0.5 * (pts[ok] + pr[ok])
-        src[ok] = 2
-    return PointCloud(pts.astype(np.float32), L.texture[ys, xs].astype(np.uint8), src)
+    valid = np.ascontiguousarray(L.valid, np.bool_)
+    h, w = valid.shape
+    xyz_l = np.ascontiguousarray(L.xyz)
+    if xyz_l.shape != (h, w, 3):
+        raise ValueError(f"maps['left'].xyz must be (H, W, 3) matching its valid mask {valid.shape}, got {xyz_l.shape}")
+    tex = np.asarray(L.texture)
+    tex = np.ascontiguousarray(np.repeat(tex[..., None], 3, axis=2) if tex.ndim == 2 else tex[..., :3])
+    dl = np.ascontiguousarray(disp_left, np.float64)
+    if dl.shape != (h, w):
+        raise ValueError(f"disp_left must be {(h, w)}, got {dl.shape}")
+    use_right = "right" in maps
+    xyz_r = np.ascontiguousarray(maps["right"].xyz) if use_right else xyz_l
+    start = _row_counts(valid)
+    n = int(start[-1])
+    pts = np.empty((n, 3), np.float32)
+    cols = np.empty((n, 3), np.uint8)
+    src = np.empty(n, np.uint8)
+    _fuse_kernel(valid, xyz_l, tex.astype(np.uint8, copy=False), dl, xyz_r, use_right, start, pts, cols, src)
+    return PointCloud(pts, cols, src)

@@ -59,10 +59,11 @@ def _face_cascade():
     return None if c.empty() else c
 
 
-def detect_face(white: np.ndarray, work_width_px: int = 240) -> tuple[int, int, int, int] | None:
+def detect_face(white: np.ndarray, work_width_px: int = 240, min_weight: float = 1.0) -> tuple[int, int, int, int] | None:
     """Largest frontal face on a white image, (x0, y0, x1, y1) pixels, or None.
 
     white : (H, W) grey image.  The detector runs on a copy scaled to ``work_width_px`` wide.
+    min_weight : least cascade level weight (confidence) of a detection that is believed.
     """
     cascade = _face_cascade()
     if cascade is None:
@@ -74,7 +75,11 @@ def detect_face(white: np.ndarray, work_width_px: int = 240) -> tuple[int, int, 
     small = cv2.resize(img, None, fx=s, fy=s, interpolation=cv2.INTER_AREA) if s < 1 else img
     small = cv2.equalizeHist(small)
     side = max(24, small.shape[1] // 8)  # a face nearer than 1/8 of the frame is not the subject
-    faces = cascade.detectMultiScale(small, scaleFactor=1.15, minNeighbors=4, minSize=(side, side))
+    faces, _, weights = cascade.detectMultiScale3(small, scaleFactor=1.15, minNeighbors=4, minSize=(side, side),
+                                                  outputRejectLevels=True)
+    # a weak detection is a false face in smooth texture (seen on a blotchy plane: weight < 0, where
+    # faces score 5-9): taking it would cut a plane or a bust down to a wrong head box
+    faces = [f for f, wt in zip(faces, np.asarray(weights).reshape(-1)) if wt >= min_weight]
     if len(faces) == 0:
         return None
     x, y, w, h = max(faces, key=lambda f: f[2] * f[3])

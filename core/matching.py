@@ -39,6 +39,10 @@ class MatchOptions:
     width_scale : |log| ratio of local fringe widths that costs 1.
     prior_scale : cost 1 at this distance (in local half-periods) from a prior right position.
     disparity_range_px : (min, max) allowed ``x_left - x_right`` in rectified pixels.
+    order_correction : re-decide each region's fringe order from the texture of the whole region
+        (:func:`correct_fringe_order`).  order_z_threshold : standard errors its evidence must reach.
+    grow_passes : extra passes that match what is left unmatched near matched neighbours (within
+        ``grow_rows_radius`` rows along the fringe curve), so steep bumps (a nose) are not lost.
     """
 
     occlusion_cost: float = 1.0
@@ -48,6 +52,10 @@ class MatchOptions:
     width_scale: float = 0.7
     prior_scale: float = 0.5
     disparity_range_px: tuple[float, float] = (-1e9, 1e9)
+    order_correction: bool = True
+    order_z_threshold: float = 4.0
+    grow_passes: int = 3
+    grow_rows_radius: int = 6
 
     def __post_init__(self) -> None:
         for name in ("occlusion_cost", "texture_scale", "coarse_texture_scale", "width_scale", "prior_scale"):
@@ -432,9 +440,191 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
     o2 = dataclasses.replace(o, edge_skip_fraction=1.0)
     m2 = match_rows(left, right, white_left, white_right, o2, prior_x_right=prior, disparity_window_px=(lo, hi),
                     features=near)
+    if o.order_correction:
+        m2, _ = correct_fringe_order(left, right, m2, white_left, white_right, labels,
+                                     disparity_range_px=o.disparity_range_px, z_threshold=o.order_z_threshold,
+                                     widths=feats[0])
+    # the long-curve prior cannot follow a steep bump (a nose sticks out by several half-periods of
+    # disparity from the rest of its fringe): grow the matches with a prior from close neighbours
+    for _ in range(o.grow_passes):
+        prior3 = disparity_prior(left, right, m2, labels, rows_radius=o.grow_rows_radius, widths=feats[0])
+        todo = (m2 < 0) & np.isfinite(prior3)
+        if not todo.any():
+            break
+        keep = m2 >= 0
+        # matched crossings keep their right partner (their prior is their own match)
+        prior3[keep] = right.x[m2[keep]]
+        dp3 = left.x - prior3
+        lo3 = np.where(np.isfinite(prior3), dp3 - window_widths * hw, lo)
+        hi3 = np.where(np.isfinite(prior3), dp3 + window_widths * hw, hi)
+        rows3 = np.unique(left.rows[todo])
+        m3 = match_rows(left, right, white_left, white_right, o2, prior_x_right=prior3,
+                        disparity_window_px=(lo3, hi3), rows=rows3, features=near)
+        sel = np.isin(left.rows, rows3)
+        m2 = np.where(sel, m3, m2)
+        if o.order_correction:
+            m2, _ = correct_fringe_order(left, right, m2, white_left, white_right, labels,
+                                         disparity_range_px=o.disparity_range_px,
+                                         z_threshold=o.order_z_threshold, widths=feats[0])
     prior2 = disparity_prior(left, right, m2, labels, cols_radius_widths=0.75, widths=feats[0])
     ok = m2 >= 0
     xr = right.x[np.maximum(m2, 0)]
     bad = ok & np.isfinite(prior2) & (np.abs(xr - prior2) > 0.5 * hw)
     m2[bad] = -1
     return m2
+
+
+# positions within a half-period at which the white images are compared (fractions of the gap)
+_ORDER_U = np.array([0.125, 0.375, 0.625, 0.875])
+
+
+def _sample_rows(img: np.ndarray, y: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Linear interpolation of (H, W) ``img`` along rows at integer ``y`` and float ``x`` (NaN outside)."""
+    h, w = img.shape
+    x0 = np.floor(x)
+    ok = (x0 >= 0) & (x0 < w - 1)
+    xi = np.clip(x0, 0, w - 2).astype(np.int64)
+    f = x - x0
+    v = img[y, xi] * (1.0 - f) + img[y, xi + 1] * f
+    return np.where(ok, v, np.nan)
+
+
+def match_regions(left: Crossings, right: Crossings, match: np.ndarray, labels: np.ndarray,
+                  widths: np.ndarray | None = None, max_jump_widths: float = 0.5) -> np.ndarray:
+    """(N_left,) int64 region label of each matched left crossing (-1 where unmatched).
+
+    A region is a set of matches that hold together without a fringe-order jump: neighbours on a
+    row matched to neighbouring right crossings, and neighbours along a fringe curve whose
+    disparities differ by less than ``max_jump_widths`` local half-periods.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n = len(left)
+    ok = match >= 0
+    out = np.full(n, -1, np.int64)
+    if not ok.any():
+        return out
+    rows = left.rows
+    hw = np.maximum(local_widths(left) if widths is None else np.asarray(widths, np.float64), 1.0)
+    disp = np.where(ok, left.x - right.x[np.maximum(match, 0)], np.nan)
+    a = np.flatnonzero((rows[:-1] == rows[1:]) & ok[:-1] & ok[1:] & (match[1:] == match[:-1] + 1))
+    e1 = (a, a + 1)
+    order = np.lexsort((rows, labels))
+    s0, s1 = order[:-1], order[1:]
+    with np.errstate(invalid="ignore"):
+        v = ((labels[s0] == labels[s1]) & (rows[s1] - rows[s0] <= 2) & ok[s0] & ok[s1]
+             & (np.abs(disp[s0] - disp[s1]) < max_jump_widths * hw[s0]))
+    src = np.concatenate([e1[0], s0[v]])
+    dst = np.concatenate([e1[1], s1[v]])
+    g = coo_matrix((np.ones(src.size, np.int8), (src, dst)), shape=(n, n))
+    _, lab = connected_components(g, directed=False)
+    out[ok] = lab[ok]
+    # renumber the matched regions 0..R-1
+    _, out[ok] = np.unique(out[ok], return_inverse=True)
+    return out
+
+
+def correct_fringe_order(left: Crossings, right: Crossings, match: np.ndarray, white_left: np.ndarray,
+                         white_right: np.ndarray, labels: np.ndarray, shifts: int = 2,
+                         disparity_range_px: tuple[float, float] = (-1e9, 1e9), min_intervals: int = 20,
+                         z_threshold: float = 4.0, widths: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
+    """Re-decide the fringe order of every region of matches from the texture of the whole region.
+
+    A fringe cannot be told from the one a period away by the fringes themselves; a row matcher
+    decides from the texture near each crossing, which a smooth surface makes faint.  Here the
+    evidence of a whole region (see :func:`match_regions`) is pooled: every half-period between two
+    matched neighbours is compared, at several points, between the left white image and the right
+    one at the same phase ``k`` fringes further (k in -shifts..shifts, i.e. ``2k`` crossings on the
+    right row), after a per-region gain.  A region moves to the order whose paired per-half-period
+    differences are lower than those of the current order by more than ``z_threshold`` standard
+    errors (a textureless region keeps its order).  Right crossings claimed twice afterwards are
+    unmatched.
+
+    white_left, white_right : (H, W) rectified white images, grey levels.
+    labels : fringe curve labels of the left crossings (:func:`fringescan.core.axis.link_fringe_curves`).
+    disparity_range_px : allowed ``x_left - x_right``; an order that leaves it is not considered.
+    Returns (corrected match (N_left,) int64, info dict: regions, shifted (regions moved), moved (crossings moved)).
+    """
+    match = np.asarray(match, np.int64).copy()
+    info = {"regions": 0, "shifted": 0, "moved": 0}
+    reg = match_regions(left, right, match, labels, widths)
+    nreg = int(reg.max()) + 1 if (reg >= 0).any() else 0
+    info["regions"] = nreg
+    if nreg == 0:
+        return match, info
+    rows = left.rows
+    rrs = right.row_start
+    ok = match >= 0
+    a = np.flatnonzero((rows[:-1] == rows[1:]) & ok[:-1] & ok[1:] & (match[1:] == match[:-1] + 1))
+    if a.size == 0:
+        return match, info
+    b = match[a]
+    y = rows[a]
+    ra = reg[a]
+    wl_img = np.asarray(white_left, np.float32)
+    wr_img = np.asarray(white_right, np.float32)
+    u = _ORDER_U[None, :]
+    xl = left.x[a, None] + u * (left.x[a + 1] - left.x[a])[:, None]
+    wl = _sample_rows(wl_img, y[:, None], xl)  # (M, S)
+    lo_d, hi_d = disparity_range_px
+    ks = np.arange(-shifts, shifts + 1)
+    wr = np.full((ks.size,) + wl.shape, np.nan)
+    for i, k in enumerate(ks):
+        b2 = b + 2 * k
+        inrow = (b2 >= rrs[y]) & (b2 + 1 < rrs[y + 1])
+        b2c = np.clip(b2, 0, len(right) - 2)
+        xr = right.x[b2c, None] + u * (right.x[b2c + 1] - right.x[b2c])[:, None]
+        d = left.x[a] - right.x[b2c]
+        good = inrow & (d >= lo_d) & (d <= hi_d)
+        wr[i] = np.where(good[:, None], _sample_rows(wr_img, y[:, None], xr), np.nan)
+    # per-region gain of each order (the views may differ in exposure), then per-interval cost
+    base = np.isfinite(wl)
+    costs = np.full((ks.size, a.size), np.nan)
+    for i in range(ks.size):
+        m = base & np.isfinite(wr[i])
+        sl = np.bincount(ra, np.where(m, wl, 0).sum(1), nreg)
+        sr = np.bincount(ra, np.where(m, wr[i], 0).sum(1), nreg)
+        gain = np.where(sr > 0, sl / np.maximum(sr, 1e-9), np.nan)
+        dif = np.abs(wl - gain[ra, None] * wr[i])
+        with np.errstate(invalid="ignore"):
+            cnt = m.sum(1)
+            costs[i] = np.where(cnt >= 3, np.where(m, dif, 0).sum(1) / np.maximum(cnt, 1), np.nan)
+    i0 = int(np.flatnonzero(ks == 0)[0])
+    shift_of = np.zeros(nreg, np.int64)
+    best_mean = np.zeros(nreg)
+    n_int = np.bincount(ra, minlength=nreg)
+    for i, k in enumerate(ks):
+        if k == 0:
+            continue
+        pair = np.isfinite(costs[i]) & np.isfinite(costs[i0])
+        dlt = np.where(pair, costs[i] - costs[i0], 0.0)
+        cnt = np.bincount(ra, pair.astype(np.float64), nreg)
+        s1 = np.bincount(ra, dlt, nreg)
+        s2 = np.bincount(ra, dlt * dlt, nreg)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mean = s1 / cnt
+            var = np.maximum(s2 / cnt - mean ** 2, 1e-12)
+            z = mean / np.sqrt(var / np.maximum(cnt - 1, 1))
+        # enough paired evidence (most of the region's half-periods) and clearly better
+        cand = (cnt >= min_intervals) & (cnt >= 0.5 * n_int) & (z < -z_threshold)
+        if not cand.any():
+            continue
+        # keep the best order per region (most negative mean difference to the current one)
+        better = cand & (mean < best_mean)
+        shift_of[better] = k
+        best_mean[better] = mean[better]
+    moved = (reg >= 0) & (shift_of[np.maximum(reg, 0)] != 0)
+    if moved.any():
+        r_idx = np.flatnonzero(moved)
+        new = match[r_idx] + 2 * shift_of[reg[r_idx]]
+        inrow = (new >= rrs[rows[r_idx]]) & (new < rrs[rows[r_idx] + 1])
+        match[r_idx] = np.where(inrow, new, -1)
+        info["shifted"] = int(np.count_nonzero(shift_of))
+        info["moved"] = int(r_idx.size)
+        # a right crossing claimed twice (a moved region now overlaps its neighbour) is ambiguous
+        okm = match >= 0
+        cnt = np.bincount(match[okm], minlength=len(right))
+        dup = okm & (cnt[np.maximum(match, 0)] > 1)
+        match[dup] = -1
+    return match, info

@@ -13,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit, prange
 
 from .records import DenseMaps
 
@@ -234,7 +235,6 @@ class SyntheticFace:
         sel = np.nonzero(inside)[0][order[first]]
         ab = np.full((h * w, 2), np.nan)
         ab[pix_sorted[first]] = np.stack([A[sel], B[sel]], 1)
-        # a z-buffer sample wins only when it is not far behind a neighbour: cull see-through gaps
         ab = ab.reshape(h, w, 2)
         xyz = self._refine(camera, ab, t)
         return xyz, ab
@@ -370,8 +370,6 @@ def synthetic_frame(face: SyntheticFace, cameras: dict[str, SyntheticCamera], in
 # ----------------------------------------------------------------------------------------------------
 # robust local statistics on organised maps
 # ----------------------------------------------------------------------------------------------------
-
-from numba import njit, prange  # noqa: E402
 
 
 @njit(cache=True, parallel=True)

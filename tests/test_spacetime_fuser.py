@@ -125,10 +125,11 @@ def test_region_occluded_in_the_newest_frame_is_completed_while_the_face_moves(s
     for i in range(3):
         fr = synthetic_frame(face, cams, i, noise_mm=0.15, seed=seed)
         seen += [fr.truth_ab[c][fr.maps[c].valid] for c in cams]
-        if i == 2:   # both cameras lose one cheek (as behind an occluder) in the newest frame
+        if i == 2:   # both cameras lose a 12 mm band of one cheek (as behind an occluder) in the newest frame
             maps = {}
             for c, m in fr.maps.items():
-                lost = side * fr.truth_ab[c][..., 0] > 12.0
+                a = side * fr.truth_ab[c][..., 0]
+                lost = (a > 12.0) & (a < 24.0)
                 valid = m.valid & ~lost
                 maps[c] = DenseMaps(np.where(valid[..., None], m.xyz, np.nan), m.texture, valid)
             fr.maps.update(maps)
