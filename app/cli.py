@@ -4,7 +4,12 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
+
+# Before numpy loads: threaded BLAS on small matrices oversubscribes 2-core machines (measured 4-10x
+# slower registration); the hot loops are numba/OpenCV. Set the variable to override.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 # Each module defines `add_parser(subparsers)` and `run(args) -> int`; imported lazily so that
 # `fringescan simulate` does not pay for Rerun or harvesters.

@@ -23,9 +23,10 @@ from .core.rectify import (
     Rectification,
     compute_rectification,
     rectified_valid,
-    rectify_image,
+    rectify_images,
 )
 from .core.rig import Rig
+from .core.triangulate import disparity_map_points
 
 
 @dataclass(frozen=True)
@@ -184,7 +185,7 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
         sine_lut = sine_lut_from_response(rig.response_lut)
     for cam in ("left", "right"):
         tri = getattr(frame, cam)
-        r = {k: rectify_image(rect, cam, v) for k, v in tri.items()}
+        r = rectify_images(rect, cam, dict(tri.items()))  # the triplet in one remap
         views[cam] = (r, _inner(rectified_valid(rect, cam, getattr(rig, cam).size)))
     clock.lap("rectify")
     fms, regions = {}, {}
@@ -267,20 +268,9 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     clock.lap("fusion")
     maps, disparity = {}, {}
     for cam, disp in (("left", disp_l), ("right", disp_r)):
-        full = np.full((h, w), np.nan)
-        full[sl] = disp
-        disparity[cam] = full
-        yy, xx = np.nonzero(np.isfinite(disp))
-        dv = disp[yy, xx]
-        xx = xx + x0
-        pts = (rect.triangulate(xx, xx - dv, yy + y0) if cam == "left" else rect.triangulate(xx + dv, xx, yy + y0))
-        # rectified depth f B / d beyond the near limit (no matrix product needed)
-        good = np.all(np.isfinite(pts), axis=1) & (dv - off < f * B / near)
-        xyz = np.full((h, w, 3), np.nan, np.float32)
-        xyz[yy[good] + y0, xx[good]] = pts[good]
-        valid = np.zeros((h, w), bool)
-        valid[yy[good] + y0, xx[good]] = True
-        disparity[cam][~valid] = np.nan
+        # one pass over the crop: points, validity (positive disparity, beyond the near limit) and
+        # the full-grid disparity
+        xyz, valid, disparity[cam] = disparity_map_points(rect, disp, (y0, x0), cam, near)
         maps[cam] = DenseMaps(xyz, _texture_rgb(views[cam][0]["white"]), valid)
     clock.lap("dense_triangulate")
     xs = np.arange(w, dtype=np.float64)[None, :]

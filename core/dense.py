@@ -413,19 +413,30 @@ def _smooth_kernel(d, wt, todo, ry, rx, edge, order, out):
                     q = wt[yy, xx]
                     if q <= 0:
                         continue
+                    cnt += 1
+                    if nb == 3:  # the plane (the refit's case), written out
+                        qx, qy = q * dx, q * dy
+                        A[0, 0] += q
+                        A[0, 1] += qx
+                        A[0, 2] += qy
+                        A[1, 1] += qx * dx
+                        A[1, 2] += qx * dy
+                        A[2, 2] += qy * dy
+                        rhs[0] += q * v
+                        rhs[1] += qx * v
+                        rhs[2] += qy * v
+                        continue
                     phi[0] = 1.0
                     phi[1] = dx
                     phi[2] = dy
-                    if nb == 6:
-                        phi[3] = dx * dx
-                        phi[4] = dx * dy
-                        phi[5] = dy * dy
+                    phi[3] = dx * dx
+                    phi[4] = dx * dy
+                    phi[5] = dy * dy
                     for i in range(nb):
                         qi = q * phi[i]
                         rhs[i] += qi * v
                         for j in range(i, nb):
                             A[i, j] += qi * phi[j]
-                    cnt += 1
             if cnt == 0:
                 continue
             m = nb if cnt >= 3 * nb else (3 if cnt >= 9 else 1)
@@ -463,6 +474,55 @@ def _smooth_kernel(d, wt, todo, ry, rx, edge, order, out):
     return out
 
 
+@numba.njit(cache=True)
+def _finite_mean(d):
+    acc = 0.0
+    n = 0
+    for v in d.ravel():
+        if np.isfinite(v):
+            acc += v
+            n += 1
+    return acc / max(n, 1)
+
+
+@numba.njit(cache=True, parallel=True)
+def _prep_kernel(d, wgt, edge, c0, jump, q, qv):
+    # jump: the pixel or a 4-neighbour differs by more than edge (a depth edge); q: the weight of
+    # the valid pixels off edges (0 elsewhere); qv: q times the disparity less c0
+    h, w = d.shape
+    for y in numba.prange(h):
+        for x in range(w):
+            c = d[y, x]
+            j = False
+            if x + 1 < w and abs(d[y, x + 1] - c) > edge:
+                j = True
+            elif x > 0 and abs(c - d[y, x - 1]) > edge:
+                j = True
+            elif y + 1 < h and abs(d[y + 1, x] - c) > edge:
+                j = True
+            elif y > 0 and abs(c - d[y - 1, x]) > edge:
+                j = True
+            jump[y, x] = j
+            if np.isfinite(c) and not j:
+                q[y, x] = wgt[y, x]
+                qv[y, x] = np.float32(wgt[y, x] * (c - c0))
+            else:
+                q[y, x] = 0.0
+                qv[y, x] = 0.0
+
+
+@numba.njit(cache=True, parallel=True)
+def _todo_kernel(d, out, near_jump, tol, todo):
+    # pixels to refit edge-aware: near a depth edge, or where the fit drifted from the data
+    h, w = d.shape
+    for y in numba.prange(h):
+        for x in range(w):
+            c = d[y, x]
+            o = out[y, x]
+            todo[y, x] = np.isfinite(c) and (near_jump[y, x] or not np.isfinite(o) or abs(o - c) > tol)
+    return todo
+
+
 def smooth_disparity(disparity: np.ndarray, weight: np.ndarray, radius_px: tuple[int, int],
                      edge_px: float, order: int = 2, weighted: bool = True) -> np.ndarray:
     """Edge-aware weighted local-polynomial regression of a disparity map.
@@ -484,36 +544,45 @@ def smooth_disparity(disparity: np.ndarray, weight: np.ndarray, radius_px: tuple
     out = np.full(d.shape, np.nan)
     if not valid.any():
         return out
-    jump = np.zeros_like(valid)
-    with np.errstate(invalid="ignore"):
-        dx = np.abs(np.diff(d, axis=1)) > edge_px
-        dy = np.abs(np.diff(d, axis=0)) > edge_px
-    jump[:, 1:] |= dx
-    jump[:, :-1] |= dx
-    jump[1:, :] |= dy
-    jump[:-1, :] |= dy
     if not weighted:
+        jump = np.zeros_like(valid)
+        with np.errstate(invalid="ignore"):
+            dx = np.abs(np.diff(d, axis=1)) > edge_px
+            dy = np.abs(np.diff(d, axis=0)) > edge_px
+        jump[:, 1:] |= dx
+        jump[:, :-1] |= dx
+        jump[1:, :] |= dy
+        jump[:-1, :] |= dy
         return _smooth_unweighted(d, valid, jump, np.asarray(weight, np.float64), ry, rx, edge_px, order)
-    q = np.where(valid & ~jump, np.asarray(weight, np.float32), np.float32(0))
     # the fit is linear and holds a constant term: fitting d - c0 and adding c0 back is exact, and
     # keeps the float32 moments' magnitudes small; coordinates scaled to [-1, 1] keep the normal
     # equations well conditioned, so float32 correlations (twice as fast) lose no precision
-    c0 = float(np.median(d[valid]))
-    v = np.where(valid, (d - c0).astype(np.float32), np.float32(0))
+    c0 = _finite_mean(d)
+    jump = np.empty(d.shape, np.bool_)
+    q = np.empty(d.shape, np.float32)
+    qv = np.empty(d.shape, np.float32)
+    _prep_kernel(d, np.asarray(weight, np.float32), float(edge_px), c0, jump, q, qv)
     sx, sy = 1.0 / max(rx, 1), 1.0 / max(ry, 1)
     ux = np.arange(-rx, rx + 1, dtype=np.float64) * sx
     uy = np.arange(-ry, ry + 1, dtype=np.float64) * sy
     exps = _EXPS[:3] if order == 1 else _EXPS
     need = sorted({(ea[0] + eb[0], ea[1] + eb[1]) for ea in exps for eb in exps})
+    # separable correlations sharing their vertical passes: q and qv filtered along columns with
+    # uy^b once, then along rows with ux^a for each moment
+    col = {}
+    for src, powers in (("q", {ab[1] for ab in need}), ("qv", {e[1] for e in exps})):
+        img = q if src == "q" else qv
+        for b in powers:
+            col[src, b] = cv2.filter2D(img, cv2.CV_32F, (uy ** b).astype(np.float32)[:, None],
+                                       borderType=cv2.BORDER_CONSTANT)
     Mom = np.empty((len(need),) + d.shape, np.float32)
     for i, ab in enumerate(need):
-        cv2.sepFilter2D(q, cv2.CV_32F, (ux ** ab[0]).astype(np.float32), (uy ** ab[1]).astype(np.float32),
-                        dst=Mom[i], borderType=cv2.BORDER_CONSTANT)
-    qv = q * v
+        cv2.filter2D(col["q", ab[1]], cv2.CV_32F, (ux ** ab[0]).astype(np.float32)[None, :], dst=Mom[i],
+                     borderType=cv2.BORDER_CONSTANT)
     Rv = np.empty((len(exps),) + d.shape, np.float32)
     for i, e in enumerate(exps):
-        cv2.sepFilter2D(qv, cv2.CV_32F, (ux ** e[0]).astype(np.float32), (uy ** e[1]).astype(np.float32),
-                        dst=Rv[i], borderType=cv2.BORDER_CONSTANT)
+        cv2.filter2D(col["qv", e[1]], cv2.CV_32F, (ux ** e[0]).astype(np.float32)[None, :], dst=Rv[i],
+                     borderType=cv2.BORDER_CONSTANT)
     idx = np.array([[need.index((ea[0] + eb[0], ea[1] + eb[1])) for eb in exps] for ea in exps], np.int64)
     # the Cholesky pivots scale with the squared basis scale: the same singularity test as unscaled
     piv = np.array([(sx ** e[0] * sy ** e[1]) ** 2 for e in exps], np.float64) * 1e-6
@@ -521,8 +590,7 @@ def smooth_disparity(disparity: np.ndarray, weight: np.ndarray, radius_px: tuple
     # where the window straddles a depth edge the fit drifts from the data: refit those pixels with
     # the edge-aware kernel, which drops neighbours of another surface
     near_jump = cv2.dilate(jump.astype(np.uint8), np.ones((2 * ry + 1, 2 * rx + 1), np.uint8)).astype(bool)
-    with np.errstate(invalid="ignore"):
-        todo = valid & (near_jump | (np.abs(out - d) > 0.5 * edge_px) | ~np.isfinite(out))
+    todo = _todo_kernel(d, out, near_jump, 0.5 * float(edge_px), np.empty(d.shape, np.bool_))
     if todo.any():
         # a plane on a smaller window there: on a window cut by the edge a quadric extrapolates and
         # amplifies noise, and a surface edge calls for a shorter reach

@@ -8,6 +8,52 @@ import numpy as np
 from .records import DenseMaps, PointCloud
 
 
+@numba.njit(cache=True, parallel=True)
+def _push_kernel(d, hi, lo):
+    h, w = d.shape
+    for y in numba.prange(h):
+        for x in range(w):
+            v = d[y, x]
+            if np.isfinite(v):
+                hi[y, x] = np.float32(v)
+                lo[y, x] = np.float32(v)
+            else:
+                hi[y, x] = 1e6
+                lo[y, x] = -1e6
+
+
+@numba.njit(cache=True, parallel=True)
+def _median_jump_kernel(d, mh, ml, count, median_px, edge_px, core):
+    # drops (NaN, in d) the pixels far from their valid neighbours' median or nearly alone, then
+    # marks in core the kept pixels with no jump above edge_px to a kept left or upper neighbour
+    h, w = d.shape
+    for y in numba.prange(h):
+        for x in range(w):
+            v = d[y, x]
+            if not np.isfinite(v):
+                continue
+            f = np.float32(v)
+            c = count[y, x]
+            if c >= 13:
+                med = np.float32(0.5) * (mh[y, x] + ml[y, x])
+                if abs(f - med) > median_px:
+                    d[y, x] = np.nan
+            elif c < 5:
+                d[y, x] = np.nan
+    for y in numba.prange(h):  # after the first loop: reads the neighbours it dropped
+        for x in range(w):
+            v = d[y, x]
+            if not np.isfinite(v):
+                core[y, x] = 0
+                continue
+            j = False
+            if x > 0 and np.isfinite(d[y, x - 1]) and not (abs(v - d[y, x - 1]) <= edge_px):
+                j = True
+            if y > 0 and np.isfinite(d[y - 1, x]) and not (abs(v - d[y - 1, x]) <= edge_px):
+                j = True
+            core[y, x] = 0 if j else 1
+
+
 def remove_outliers(disparity: np.ndarray, median_px: float = 1.0, edge_px: float = 1.5,
                     min_component_frac: float = 0.01, min_component_px: int = 50) -> np.ndarray:
     """Clean a disparity map; returns a copy with outliers set to NaN.
@@ -18,29 +64,22 @@ def remove_outliers(disparity: np.ndarray, median_px: float = 1.0, edge_px: floa
         ``min_component_frac`` of the valid pixels (and than ``min_component_px``) are dropped, which
         removes islands left by a fringe matched to the wrong partner.
     """
-    d = np.asarray(disparity, np.float64).copy()
+    d = np.array(disparity, np.float64)
     valid = np.isfinite(d)
     if not valid.any():
         return d
-    fill = np.where(valid, d, 0).astype(np.float32)
     # median of valid neighbours: median-filter with invalid pixels pushed far away on alternate sides
-    hi = np.where(valid, fill, 1e6).astype(np.float32)
-    lo = np.where(valid, fill, -1e6).astype(np.float32)
+    hi = np.empty(d.shape, np.float32)
+    lo = np.empty(d.shape, np.float32)
+    _push_kernel(d, hi, lo)
     mh, ml = cv2.medianBlur(hi, 5), cv2.medianBlur(lo, 5)
     count = cv2.boxFilter(valid.astype(np.float32), -1, (5, 5), normalize=False, borderType=cv2.BORDER_CONSTANT)
     # with most of the 5x5 valid both medians are the median of the valid values; at a border (fewer
-    # valid) the pixel is only judged against the nearer of the two, and dropped when nearly alone
-    med = np.where(count >= 13, 0.5 * (mh + ml), np.where(np.abs(fill - mh) < np.abs(fill - ml), mh, ml))
-    bad = (count >= 13) & (np.abs(fill - med) > median_px)
-    d[valid & (bad | (count < 5))] = np.nan
+    # valid) the pixel is only judged against the nearer of the two, and dropped when nearly alone;
+    # then the grid is broken where the disparity jumps (core: valid pixels off jumps)
+    core = np.empty(d.shape, np.uint8)
+    _median_jump_kernel(d, mh, ml, count, float(median_px), float(edge_px), core)
     valid = np.isfinite(d)
-    # break the grid where the disparity jumps, then drop small connected parts
-    dx = np.abs(np.diff(np.where(valid, d, np.nan), axis=1))
-    dy = np.abs(np.diff(np.where(valid, d, np.nan), axis=0))
-    jump = np.zeros_like(valid)
-    jump[:, 1:] |= ~(dx <= edge_px) & valid[:, 1:] & valid[:, :-1]
-    jump[1:, :] |= ~(dy <= edge_px) & valid[1:, :] & valid[:-1, :]
-    core = (valid & ~jump).astype(np.uint8)
     n, lab, stats, _ = cv2.connectedComponentsWithStats(core, connectivity=4)
     if n > 1:
         min_area = max(min_component_px, min_component_frac * valid.sum())

@@ -189,3 +189,23 @@ def rectified_valid(rect: Rectification, camera: str, raw_size: tuple[int, int])
     mx, my = rect.maps(camera)
     w, h = raw_size
     return (mx >= 1) & (mx <= w - 2) & (my >= 1) & (my <= h - 2)
+
+
+def rectify_images(rect: Rectification, camera: str, images: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Remap several raw images of ``camera`` (e.g. a triplet) onto its rectified grid at once.
+
+    images : {name: (H, W) or (H, W, 3) array}.  Up to four single-channel images of one shape and
+    dtype are stacked as the channels of one image and remapped in one call (the source
+    coordinates are interpolated once for all of them: about half the time of separate calls);
+    the results are then channel views of that image, bit-identical to :func:`rectify_image`.
+    Anything else is remapped image by image.  Returns {name: rectified image}.
+    """
+    names = list(images)
+    arrs = [np.asarray(images[k]) for k in names]
+    if (2 <= len(arrs) <= 4 and all(a.ndim == 2 for a in arrs)
+            and len({(a.shape, a.dtype) for a in arrs}) == 1):
+        # cv2 has no 2-channel remap fast path worth it; 3 channels is its native case
+        stack = arrs + [arrs[-1]] * (3 - len(arrs)) if len(arrs) < 3 else arrs
+        out = rectify_image(rect, camera, cv2.merge(stack))
+        return {k: out[..., i] for i, k in enumerate(names)}
+    return {k: rectify_image(rect, camera, a) for k, a in zip(names, arrs)}

@@ -1,6 +1,7 @@
 """Vectorised ray-ray triangulation (midpoint of the common perpendicular)."""
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 
@@ -32,3 +33,67 @@ def triangulate_rays(o1: np.ndarray, d1: np.ndarray, o2: np.ndarray, d2: np.ndar
     pts = np.where(bad[..., None], np.nan, 0.5 * (p1 + p2))
     gap = np.where(bad, np.nan, np.linalg.norm(p1 - p2, axis=-1))
     return pts, gap
+
+
+@numba.njit(cache=True, parallel=True)
+def _disparity_points_kernel(disp, y0, x0, right, f, B, cxl, cxr, cy, R, max_d, xyz, valid, disp_full):
+    h, w = valid.shape
+    ch, cw = disp.shape
+    for y in numba.prange(h):
+        for x in range(w):
+            xyz[y, x, 0] = np.nan
+            xyz[y, x, 1] = np.nan
+            xyz[y, x, 2] = np.nan
+            valid[y, x] = False
+            disp_full[y, x] = np.nan
+        yc = y - y0
+        if yc < 0 or yc >= ch:
+            continue
+        for xc in range(cw):
+            dv = disp[yc, xc]
+            if not np.isfinite(dv):
+                continue
+            x = xc + x0
+            xl = (x + dv if right else float(x)) - cxl
+            xr = (float(x) if right else x - dv) - cxr
+            d = xl - xr
+            # positive rectified disparity, and not nearer than the near limit (f B / d beyond it)
+            if not (d > 0) or not (d < max_d):
+                continue
+            z = f * B / d
+            s = z / f
+            a = xl * s
+            b = (y - cy) * s
+            for k in range(3):  # world = R1^T (a, b, z)
+                xyz[y, x, k] = R[0, k] * a + R[1, k] * b + R[2, k] * z
+            valid[y, x] = True
+            disp_full[y, x] = dv
+
+
+def disparity_map_points(rect, disparity: np.ndarray, origin: tuple[int, int], camera: str,
+                         near_mm: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Organised point map of one camera's rectified disparity map, in the world frame.
+
+    rect : the rig's :class:`fringescan.core.rectify.Rectification`.
+    disparity : (h, w) float px ``x_left - x_right`` on a crop of ``camera``'s rectified grid, NaN where none.
+    origin : (y0, x0) of the crop on the rectified grid, px.  camera : "left" or "right" (the grid).
+    near_mm : points nearer than this depth are dropped.
+    Returns (xyz (H, W, 3) float32 mm, NaN where invalid; valid (H, W) bool; disparity (H, W)
+    float64 px on the whole rectified grid, NaN where not valid), H, W the rectified size.
+    """
+    if camera not in ("left", "right"):
+        raise ValueError(f"camera must be 'left' or 'right', got {camera!r}")
+    if not near_mm > 0:
+        raise ValueError(f"near_mm must be > 0, got {near_mm}")
+    d = np.ascontiguousarray(disparity, np.float64)
+    W, H = rect.size
+    y0, x0 = int(origin[0]), int(origin[1])
+    if d.ndim != 2 or y0 < 0 or x0 < 0 or y0 + d.shape[0] > H or x0 + d.shape[1] > W:
+        raise ValueError(f"disparity crop {d.shape} at origin {origin} does not fit the {W}x{H} rectified grid")
+    f, B = rect.focal_px, rect.baseline_mm
+    xyz = np.empty((H, W, 3), np.float32)
+    valid = np.empty((H, W), np.bool_)
+    full = np.empty((H, W), np.float64)
+    _disparity_points_kernel(d, y0, x0, camera == "right", f, B, rect.cx_left, rect.cx_right, rect.cy,
+                             np.ascontiguousarray(rect.R1, np.float64), f * B / near_mm, xyz, valid, full)
+    return xyz, valid, full
