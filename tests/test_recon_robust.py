@@ -104,9 +104,10 @@ def test_injected_fringe_slip_is_undone(tmp_path, scene, rig_name, seed, shift):
     labels = link_fringe_curves(L.x, L.polarity, L.row_start)
     fixed, info = correct_fringe_order(L, R, slipped, fms["left"].white, fms["right"].white, labels,
                                        disparity_range_px=drange)
-    assert info["shifted"] >= 1 and info["moved"] > 0.5 * blk.sum(), info
+    assert info["shifted"] >= 1 and info["moved"] > 0.5 * np.count_nonzero(slipped[blk] >= 0), info
     # the slipped block was put back (not just dropped) and nothing that was right moved away
-    assert np.mean(fixed[blk] == match[blk]) > 0.9
+    inj = blk & (slipped >= 0)  # (a slip that left the row cannot be put back: it was unmatched)
+    assert np.mean(fixed[inj] == match[inj]) > 0.9
     d_fix = _distances(rect, cross, fixed, truth)
     kept = good & (fixed >= 0)
     assert kept.sum() > 0.9 * good.sum()

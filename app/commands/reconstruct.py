@@ -82,8 +82,10 @@ def run(args: argparse.Namespace) -> int:
         tqdm.write(f"frame {index:06d}: {len(result.sparse)} sparse, {len(result.cloud)} dense"
                    f"{f', {len(cloud)} fused' if fuser is not None else ''} points; "
                    f"{t.get('total', 0):.0f} ms ({stages}){axis}")
-        if args.mesh and "left" in result.maps:
-            m = result.maps["left"]
+        # with --temporal the mesh is the fused model (its finer grid), else the spatial one
+        maps = fuser.last.maps if fuser is not None and fuser.last.fused else result.maps
+        if args.mesh and "left" in maps:
+            m = maps["left"]
             mesh = grid_mesh(m.xyz, m.valid, m.texture)
             write_mesh_ply(out / f"mesh_{index:06d}.ply", mesh)
             write_obj(out / f"mesh_{index:06d}.obj", mesh, m.texture)
