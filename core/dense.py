@@ -94,7 +94,7 @@ def _pava(v, w, val, wt, cnt):
             i += 1
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True)  # prange marks independent rows; serial: cheap, compiles 4x faster
 def _phase_kernel(sine, mod, x, pol, rs, peak, gap_factor, min_w, min_mod, psi, seg, wgt, side):
     # rows are independent: each thread keeps its own scratch, one allocation per row
     h, w = sine.shape
@@ -300,7 +300,7 @@ def _collect(y, j, start, xb, rs_b, psi_b, seg_b, side_b, sx, sv):
     return k
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True)  # prange marks independent rows; serial: cheap, compiles 4x faster
 def _match_kernel(psi_a, seg_a, side_a, rs_a, xb_cross, rs_b, psi_b, seg_b, side_b, match, wgt_a, wgt_b,
                   out_x, out_w):
     # rows are independent (each thread has its own sample buffers); every output pixel is written
@@ -485,7 +485,7 @@ def _finite_mean(d):
     return acc / max(n, 1)
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True)  # prange marks independent rows; serial: cheap, compiles 4x faster
 def _prep_kernel(d, wgt, edge, c0, jump, q, qv):
     # jump: the pixel or a 4-neighbour differs by more than edge (a depth edge); q: the weight of
     # the valid pixels off edges (0 elsewhere); qv: q times the disparity less c0
@@ -511,7 +511,7 @@ def _prep_kernel(d, wgt, edge, c0, jump, q, qv):
                 qv[y, x] = 0.0
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True)  # prange marks independent rows; serial: cheap, compiles 4x faster
 def _todo_kernel(d, out, near_jump, tol, todo):
     # pixels to refit edge-aware: near a depth edge, or where the fit drifted from the data
     h, w = d.shape
@@ -624,25 +624,29 @@ def _centre6(a00, a01, a02, a03, a04, a05, a11, a12, a13, a14, a15, a22, a23, a2
     # Cholesky solve of the 6x6 normal equations written out (a quarter faster than loops); returns
     # the fitted centre value b0, NaN when a pivot is below its limit p_i (caller drops parameters)
     s = a00
-    if s <= p0: return np.nan
+    if s <= p0:
+        return np.nan
     l00 = np.sqrt(s)
     i0 = 1.0 / l00
     l10 = (a01) * i0
     s = a11 - l10 * l10
-    if s <= p1: return np.nan
+    if s <= p1:
+        return np.nan
     l11 = np.sqrt(s)
     i1 = 1.0 / l11
     l20 = (a02) * i0
     l21 = (a12 - l20 * l10) * i1
     s = a22 - l20 * l20 - l21 * l21
-    if s <= p2: return np.nan
+    if s <= p2:
+        return np.nan
     l22 = np.sqrt(s)
     i2 = 1.0 / l22
     l30 = (a03) * i0
     l31 = (a13 - l30 * l10) * i1
     l32 = (a23 - l30 * l20 - l31 * l21) * i2
     s = a33 - l30 * l30 - l31 * l31 - l32 * l32
-    if s <= p3: return np.nan
+    if s <= p3:
+        return np.nan
     l33 = np.sqrt(s)
     i3 = 1.0 / l33
     l40 = (a04) * i0
@@ -650,7 +654,8 @@ def _centre6(a00, a01, a02, a03, a04, a05, a11, a12, a13, a14, a15, a22, a23, a2
     l42 = (a24 - l40 * l20 - l41 * l21) * i2
     l43 = (a34 - l40 * l30 - l41 * l31 - l42 * l32) * i3
     s = a44 - l40 * l40 - l41 * l41 - l42 * l42 - l43 * l43
-    if s <= p4: return np.nan
+    if s <= p4:
+        return np.nan
     l44 = np.sqrt(s)
     i4 = 1.0 / l44
     l50 = (a05) * i0
@@ -659,7 +664,8 @@ def _centre6(a00, a01, a02, a03, a04, a05, a11, a12, a13, a14, a15, a22, a23, a2
     l53 = (a35 - l50 * l30 - l51 * l31 - l52 * l32) * i3
     l54 = (a45 - l50 * l40 - l51 * l41 - l52 * l42 - l53 * l43) * i4
     s = a55 - l50 * l50 - l51 * l51 - l52 * l52 - l53 * l53 - l54 * l54
-    if s <= p5: return np.nan
+    if s <= p5:
+        return np.nan
     l55 = np.sqrt(s)
     i5 = 1.0 / l55
     z0 = (r0) * i0

@@ -8,7 +8,7 @@ import numpy as np
 from .records import DenseMaps, PointCloud
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True)  # prange marks independent rows; serial: cheap, compiles 4x faster
 def _push_kernel(d, hi, lo):
     h, w = d.shape
     for y in numba.prange(h):
@@ -22,7 +22,7 @@ def _push_kernel(d, hi, lo):
                 lo[y, x] = -1e6
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True)  # prange marks independent rows; serial: cheap, compiles 4x faster
 def _median_jump_kernel(d, mh, ml, count, median_px, edge_px, core):
     # drops (NaN, in d) the pixels far from their valid neighbours' median or nearly alone, then
     # marks in core the kept pixels with no jump above edge_px to a kept left or upper neighbour
@@ -92,7 +92,7 @@ def remove_outliers(disparity: np.ndarray, median_px: float = 1.0, edge_px: floa
     return d
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True)  # prange marks independent rows; serial: cheap, compiles 4x faster
 def _lr_kernel(d_a, d_b, sign, tol, ok):
     h, w = d_a.shape
     for y in numba.prange(h):
@@ -137,7 +137,7 @@ def _row_counts(valid):
     return start
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True)  # prange marks independent rows; serial: cheap, compiles 4x faster
 def _fuse_kernel(valid, xyz_l, tex_l, disp_l, xyz_r, use_right, start, pts, cols, src):
     h, w = valid.shape
     for y in numba.prange(h):

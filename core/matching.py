@@ -41,8 +41,9 @@ class MatchOptions:
     disparity_range_px : (min, max) allowed ``x_left - x_right`` in rectified pixels.
     order_correction : re-decide each region's fringe order from the texture of the whole region
         (:func:`correct_fringe_order`).  order_z_threshold : standard errors its evidence must reach.
-    grow_passes : extra passes that match what is left unmatched near matched neighbours (within
-        ``grow_rows_radius`` rows along the fringe curve), so steep bumps (a nose) are not lost.
+    grow_passes : extra passes that match what is left unmatched to the right crossing its matched
+        neighbours along the fringe curve (within ``grow_rows_radius`` rows) predict, so steep bumps
+        (a nose) that the long-curve prior of the row matcher misses are not lost.
     """
 
     occlusion_cost: float = 1.0
@@ -54,8 +55,9 @@ class MatchOptions:
     disparity_range_px: tuple[float, float] = (-1e9, 1e9)
     order_correction: bool = True
     order_z_threshold: float = 4.0
-    grow_passes: int = 3
+    grow_passes: int = 6
     grow_rows_radius: int = 6
+    grow_tol_widths: float = 0.3
 
     def __post_init__(self) -> None:
         for name in ("occlusion_cost", "texture_scale", "coarse_texture_scale", "width_scale", "prior_scale"):
@@ -445,27 +447,19 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
                                      disparity_range_px=o.disparity_range_px, z_threshold=o.order_z_threshold,
                                      widths=feats[0])
     # the long-curve prior cannot follow a steep bump (a nose sticks out by several half-periods of
-    # disparity from the rest of its fringe): grow the matches with a prior from close neighbours
+    # disparity from the rest of its fringe): grow the matches from close neighbours along the curve
     for _ in range(o.grow_passes):
         prior3 = disparity_prior(left, right, m2, labels, rows_radius=o.grow_rows_radius, widths=feats[0])
         todo = (m2 < 0) & np.isfinite(prior3)
         if not todo.any():
             break
-        keep = m2 >= 0
-        # matched crossings keep their right partner (their prior is their own match)
-        prior3[keep] = right.x[m2[keep]]
-        dp3 = left.x - prior3
-        lo3 = np.where(np.isfinite(prior3), dp3 - window_widths * hw, lo)
-        hi3 = np.where(np.isfinite(prior3), dp3 + window_widths * hw, hi)
-        rows3 = np.unique(left.rows[todo])
-        m3 = match_rows(left, right, white_left, white_right, o2, prior_x_right=prior3,
-                        disparity_window_px=(lo3, hi3), rows=rows3, features=near)
-        sel = np.isin(left.rows, rows3)
-        m2 = np.where(sel, m3, m2)
-        if o.order_correction:
-            m2, _ = correct_fringe_order(left, right, m2, white_left, white_right, labels,
-                                         disparity_range_px=o.disparity_range_px,
-                                         z_threshold=o.order_z_threshold, widths=feats[0])
+        m2, added = grow_matches(left, right, m2, prior3, hw, o.disparity_range_px, o.grow_tol_widths)
+        if added == 0:
+            break
+    if o.order_correction and o.grow_passes > 0:
+        m2, _ = correct_fringe_order(left, right, m2, white_left, white_right, labels,
+                                     disparity_range_px=o.disparity_range_px, z_threshold=o.order_z_threshold,
+                                     widths=feats[0])
     prior2 = disparity_prior(left, right, m2, labels, cols_radius_widths=0.75, widths=feats[0])
     ok = m2 >= 0
     xr = right.x[np.maximum(m2, 0)]
@@ -628,3 +622,67 @@ def correct_fringe_order(left: Crossings, right: Crossings, match: np.ndarray, w
         dup = okm & (cnt[np.maximum(match, 0)] > 1)
         match[dup] = -1
     return match, info
+
+
+@numba.njit(cache=True)
+def _grow_kernel(lx, lp, lrs, rx, rp, rrs, match, prior, hw, tol, dlo, dhi, used):
+    added = 0
+    h = lrs.size - 1
+    for y in range(h):
+        a0, a1 = lrs[y], lrs[y + 1]
+        b0, b1 = rrs[y], rrs[y + 1]
+        if b1 == b0:
+            continue
+        prev_b = -1  # partner of the last matched crossing to the left on this row
+        for a in range(a0, a1):
+            if match[a] >= 0:
+                prev_b = match[a]
+                continue
+            p = prior[a]
+            if p != p:
+                continue
+            # next matched partner to the right: the new partner must lie between (ordering)
+            next_b = b1
+            for q in range(a + 1, a1):
+                if match[q] >= 0:
+                    next_b = match[q]
+                    break
+            # nearest right crossing of the same polarity to the predicted column
+            best = -1
+            bd = tol * hw[a]
+            lo = max(prev_b + 1, b0)
+            for b in range(lo, next_b):
+                if rx[b] > p + bd:
+                    break
+                if rp[b] == lp[a] and not used[b] and abs(rx[b] - p) < bd:
+                    d = lx[a] - rx[b]
+                    if d >= dlo and d <= dhi:
+                        bd = abs(rx[b] - p)
+                        best = b
+            if best >= 0:
+                match[a] = best
+                used[best] = True
+                prev_b = best
+                added += 1
+    return added
+
+
+def grow_matches(left: Crossings, right: Crossings, match: np.ndarray, prior_x_right: np.ndarray,
+                 half_widths: np.ndarray, disparity_range_px: tuple[float, float] = (-1e9, 1e9),
+                 tol_widths: float = 0.5) -> tuple[np.ndarray, int]:
+    """Match each unmatched left crossing to the free right crossing of its polarity nearest its prior.
+
+    prior_x_right : (N_left,) predicted right column (NaN: none), e.g. from :func:`disparity_prior`
+    of the matched neighbours.  A partner is taken only within ``tol_widths`` local half-periods of
+    the prediction (the next crossing of the same polarity is two half-periods away, so the choice is
+    unambiguous), between the partners of the row's matched neighbours (ordering) and inside the
+    disparity range.  Returns (new match (N_left,) int64, number of matches added).
+    """
+    m = np.asarray(match, np.int64).copy()
+    used = np.zeros(len(right), np.bool_)
+    used[m[m >= 0]] = True
+    lo, hi = disparity_range_px
+    added = _grow_kernel(left.x, left.polarity, left.row_start, right.x, right.polarity, right.row_start, m,
+                         np.asarray(prior_x_right, np.float64), np.maximum(np.asarray(half_widths, np.float64), 1.0),
+                         float(tol_widths), float(lo), float(hi), used)
+    return m, int(added)

@@ -35,7 +35,7 @@ def triangulate_rays(o1: np.ndarray, d1: np.ndarray, o2: np.ndarray, d2: np.ndar
     return pts, gap
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True)  # prange marks independent rows; serial: cheap, compiles 4x faster
 def _disparity_points_kernel(disp, y0, x0, right, f, B, cxl, cxr, cy, R, max_d, xyz, valid, disp_full):
     h, w = valid.shape
     ch, cw = disp.shape

@@ -220,3 +220,41 @@ def score_against_truth(points: np.ndarray, truth, index: int) -> tuple[Score, d
         return score_distances(d, signed=True), extras
     v, f = truth.mesh(index)
     return score_distances(MeshDistance(v, f)(pts)), extras
+
+
+def _project(points: np.ndarray, cam, R: np.ndarray, T: np.ndarray) -> np.ndarray:
+    uv, _ = cv2.projectPoints(np.asarray(points, np.float64).reshape(-1, 1, 3), cv2.Rodrigues(R)[0],
+                              np.asarray(T, np.float64), cam.K, cam.dist)
+    return uv.reshape(-1, 2)
+
+
+def modulation_at(points: np.ndarray, frame, sim_rig, camera: str) -> np.ndarray:
+    """(M,) fringe modulation ``Ia = white - (pos + neg) / 2`` (grey levels, 8-bit scale) that ``camera``
+    measured where it sees each of the (M, 3) surface points (left frame, mm); NaN outside its image."""
+    from fringescan.core.fringes import gray
+
+    tri = getattr(frame, camera)
+    scale = 1.0 / 256.0 if np.asarray(tri.white).dtype == np.uint16 else 1.0
+    mod = (gray(tri.white) - 0.5 * (gray(tri.pos) + gray(tri.neg))) * np.float32(scale)
+    R, T = sim_rig.pose(camera)
+    uv = _project(points, sim_rig.camera(camera), R, T)
+    w, h = sim_rig.camera(camera).size
+    ui, vi = np.rint(uv[:, 0]).astype(np.int64), np.rint(uv[:, 1]).astype(np.int64)
+    inside = (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h)
+    out = np.full(len(uv), np.nan)
+    out[inside] = mod[vi[inside], ui[inside]]
+    return out
+
+
+def usable_truth_points(truth, index: int, frame, min_modulation_dn: float = 4.0, **kw) -> np.ndarray:
+    """The surface of :func:`visible_lit_truth_points` where both cameras measured a fringe modulation of
+    at least ``min_modulation_dn`` grey levels: what a two-fringe decoder can possibly reconstruct
+    (dark hair lit at the read-noise level is left out).  A second denominator for completeness,
+    reported beside the full one, never instead of it."""
+    pts = visible_lit_truth_points(truth, index, **kw)
+    sim_rig = truth.sim_rig
+    keep = np.ones(len(pts), bool)
+    for cam in ("left", "right"):
+        with np.errstate(invalid="ignore"):
+            keep &= modulation_at(pts, frame, sim_rig, cam) >= min_modulation_dn
+    return pts[keep]

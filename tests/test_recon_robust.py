@@ -72,7 +72,9 @@ def _distances(rect, cross, match, truth):
     else:
         fin = np.all(np.isfinite(pts), axis=1)
         d = np.full(len(pts), np.inf)
-        d[fin] = MeshDistance(*truth.mesh(0))(pts[fin])
+        if not hasattr(truth, "_mesh_distance"):
+            truth._mesh_distance = MeshDistance(*truth.mesh(0), spacing_mm=1.0)  # built once per test
+        d[fin] = truth._mesh_distance(pts[fin])
     out[ok] = np.nan_to_num(d, nan=np.inf)
     return out
 

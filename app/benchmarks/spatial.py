@@ -73,6 +73,7 @@ def run(args: argparse.Namespace) -> None:
     from fringescan.sim.metrics import (
         completeness,
         score_against_truth,
+        usable_truth_points,
         visible_lit_truth_points,
     )
     from fringescan.sim.truth import Truth
@@ -108,6 +109,8 @@ def run(args: argparse.Namespace) -> None:
                 sparse_score, _ = score_against_truth(res.sparse, truth, index)
                 surf = visible_lit_truth_points(truth, index)
                 comp = completeness(res.cloud.points, surf)
+                usable = usable_truth_points(truth, index, frame)
+                comp_u = completeness(res.cloud.points, usable)
                 axis_err = (res.axis.angle_to(truth.projector.axis_direction) if res.axis is not None else float("nan"))
                 sg_pts, sg_ms = sgbm_points(res, frame, reader.rig)
                 sg_score, sg_extras = score_against_truth(sg_pts, truth, index)
@@ -118,6 +121,8 @@ def run(args: argparse.Namespace) -> None:
                       f"{100 * comp:.2f}%  {res.timings_ms['total']:.0f} ms wall, {cpu_ms:.0f} ms CPU  "
                       f"peak numpy mem {peak / 2**20:.0f} MiB")
                 print(f"  sparse: {sparse_score.line()}")
+                print(f"  completeness on the surface with modulation >= 4 DN in both views "
+                      f"({100 * len(usable) / max(1, len(surf)):.1f}% of it): {100 * comp_u:.2f}%")
                 if extras:
                     print("  sphere: " + ", ".join(f"{k} {v:+.4f}" for k, v in extras.items()))
                 print(f"  axis  : {axis_err:.5f} rad from truth" + (f" ({res.axis.n_planes} fringe planes)"
