@@ -262,7 +262,7 @@ class TemporalFuser:
 
         # --- registration points of the newest frame (both cameras), with normals ---------------------
         pts, nrm = [], []
-        for cam, c in cams.items():
+        for c in cams.values():
             n = normal_map(c["xyz"], c["keep"])
             ok = c["keep"] & np.all(np.isfinite(n), axis=2)
             pts.append(c["xyz"][ok])

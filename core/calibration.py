@@ -763,7 +763,8 @@ def measure_response(ramp: Mapping[int, Mapping[str, np.ndarray]]) -> ResponseFi
     per_cam, signal, lit, sat = {}, {}, {}, {}
     for cam in cams:
         black_img, white_img = ramp[0][cam], ramp[255][cam]
-        maxval = float(np.iinfo(np.asarray(white_img).dtype).max) if np.issubdtype(np.asarray(white_img).dtype, np.integer) else np.inf
+        dtype = np.asarray(white_img).dtype
+        maxval = float(np.iinfo(dtype).max) if np.issubdtype(dtype, np.integer) else np.inf
         mask = lit_region(gray(black_img), gray(white_img), saturation=maxval)
         loose = lit_region(gray(black_img), gray(white_img), saturation=np.inf)
         sat[cam] = float(1 - mask.sum() / max(loose.sum(), 1))

@@ -58,6 +58,7 @@ class MatchOptions:
     grow_passes: int = 6
     grow_rows_radius: int = 6
     grow_tol_widths: float = 0.3
+    grow_max_cost: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("occlusion_cost", "texture_scale", "coarse_texture_scale", "width_scale", "prior_scale"):
@@ -453,7 +454,8 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
         todo = (m2 < 0) & np.isfinite(prior3)
         if not todo.any():
             break
-        m2, added = grow_matches(left, right, m2, prior3, hw, o.disparity_range_px, o.grow_tol_widths)
+        m2, added = grow_matches(left, right, m2, prior3, hw, near, o.disparity_range_px, o.grow_tol_widths, o,
+                                 o.grow_max_cost)
         if added == 0:
             break
     if o.order_correction and o.grow_passes > 0:
@@ -625,7 +627,8 @@ def correct_fringe_order(left: Crossings, right: Crossings, match: np.ndarray, w
 
 
 @numba.njit(cache=True)
-def _grow_kernel(lx, lp, lrs, rx, rp, rrs, match, prior, hw, tol, dlo, dhi, used):
+def _grow_kernel(lx, lp, lrs, rx, rp, rrs, match, prior, hw, tol, dlo, dhi, used, lf, rf, lgl, lgr, rgl, rgr,
+                 tex_s, wid_s, max_cost):
     added = 0
     h = lrs.size - 1
     for y in range(h):
@@ -660,6 +663,24 @@ def _grow_kernel(lx, lp, lrs, rx, rp, rrs, match, prior, hw, tol, dlo, dhi, used
                         bd = abs(rx[b] - p)
                         best = b
             if best >= 0:
+                # the same evidence the row matcher weighs: close-up texture and fringe widths
+                b = best
+                tc = 0.0
+                nq = 0
+                for q in range(lf.shape[1]):
+                    dq = lf[a, q] - rf[b, q]
+                    if not np.isnan(dq):
+                        tc += abs(dq)
+                        nq += 1
+                c = min(tc / max(nq, 1) / tex_s, 3.0)
+                wc = 3.0
+                if lgl[a] > 0 and rgl[b] > 0:
+                    wc = min(wc, abs(np.log(lgl[a] / rgl[b])) / wid_s)
+                if lgr[a] > 0 and rgr[b] > 0:
+                    wc = min(wc, abs(np.log(lgr[a] / rgr[b])) / wid_s)
+                if nq == 0 or c + wc > max_cost:
+                    best = -1
+            if best >= 0:
                 match[a] = best
                 used[best] = True
                 prev_b = best
@@ -668,21 +689,29 @@ def _grow_kernel(lx, lp, lrs, rx, rp, rrs, match, prior, hw, tol, dlo, dhi, used
 
 
 def grow_matches(left: Crossings, right: Crossings, match: np.ndarray, prior_x_right: np.ndarray,
-                 half_widths: np.ndarray, disparity_range_px: tuple[float, float] = (-1e9, 1e9),
-                 tol_widths: float = 0.5) -> tuple[np.ndarray, int]:
+                 half_widths: np.ndarray, features: tuple, disparity_range_px: tuple[float, float] = (-1e9, 1e9),
+                 tol_widths: float = 0.3, options: MatchOptions | None = None,
+                 max_cost: float = 1.0) -> tuple[np.ndarray, int]:
     """Match each unmatched left crossing to the free right crossing of its polarity nearest its prior.
 
     prior_x_right : (N_left,) predicted right column (NaN: none), e.g. from :func:`disparity_prior`
     of the matched neighbours.  A partner is taken only within ``tol_widths`` local half-periods of
     the prediction (the next crossing of the same polarity is two half-periods away, so the choice is
     unambiguous), between the partners of the row's matched neighbours (ordering) and inside the
-    disparity range.  Returns (new match (N_left,) int64, number of matches added).
+    disparity range, and only where the close-up texture and fringe widths (``features``, from
+    :func:`crossing_features` with ``near=True``) cost at most ``max_cost`` as the row matcher
+    prices them (``options``).  Returns (new match (N_left,) int64, number of matches added).
     """
+    o = options or MatchOptions()
+    _, lf, _, rf = features
+    lgl, lgr = side_gaps(left)
+    rgl, rgr = side_gaps(right)
     m = np.asarray(match, np.int64).copy()
     used = np.zeros(len(right), np.bool_)
     used[m[m >= 0]] = True
     lo, hi = disparity_range_px
     added = _grow_kernel(left.x, left.polarity, left.row_start, right.x, right.polarity, right.row_start, m,
                          np.asarray(prior_x_right, np.float64), np.maximum(np.asarray(half_widths, np.float64), 1.0),
-                         float(tol_widths), float(lo), float(hi), used)
+                         float(tol_widths), float(lo), float(hi), used, lf, rf, lgl, lgr, rgl, rgr,
+                         float(o.texture_scale), float(o.width_scale), float(max_cost))
     return m, int(added)

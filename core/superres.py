@@ -285,11 +285,11 @@ def super_resolve(uv: np.ndarray, values: np.ndarray, weights: np.ndarray, box: 
 
     P = options.radius
     shifts, coef = [], []
-    for l in range(0, P + 1):
-        for m in range(-P, P + 1):
-            if l > 0 or m > 0:          # one shift of each (s, -s) pair
-                shifts.append((l, m))
-                coef.append(options.alpha ** (abs(l) + abs(m)))
+    for dy in range(0, P + 1):
+        for dx in range(-P, P + 1):
+            if dy > 0 or dx > 0:          # one shift of each (s, -s) pair
+                shifts.append((dy, dx))
+                coef.append(options.alpha ** (abs(dy) + abs(dx)))
     shifts = np.asarray(shifts, np.int64)
     coef = np.asarray(coef, np.float32)
     diag_btv = np.zeros((H, W), np.float32)

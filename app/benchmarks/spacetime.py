@@ -33,7 +33,6 @@ def _simulated(args: argparse.Namespace, scene: str) -> None:
     """A simulated scene through the real spatial pipeline, scored against its truth (the static "head"
     gives the noise figure: same surface every frame, fresh camera noise)."""
     import tempfile
-    from types import SimpleNamespace
 
     from scipy.spatial import cKDTree
 
