@@ -58,7 +58,7 @@ class MatchOptions:
     grow_passes: int = 6
     grow_rows_radius: int = 6
     grow_tol_widths: float = 0.3
-    grow_max_cost: float = 1.0
+    grow_max_cost: float = 1.6
 
     def __post_init__(self) -> None:
         for name in ("occlusion_cost", "texture_scale", "coarse_texture_scale", "width_scale", "prior_scale"):
@@ -691,7 +691,7 @@ def _grow_kernel(lx, lp, lrs, rx, rp, rrs, match, prior, hw, tol, dlo, dhi, used
 def grow_matches(left: Crossings, right: Crossings, match: np.ndarray, prior_x_right: np.ndarray,
                  half_widths: np.ndarray, features: tuple, disparity_range_px: tuple[float, float] = (-1e9, 1e9),
                  tol_widths: float = 0.3, options: MatchOptions | None = None,
-                 max_cost: float = 1.0) -> tuple[np.ndarray, int]:
+                 max_cost: float = 1.6) -> tuple[np.ndarray, int]:
     """Match each unmatched left crossing to the free right crossing of its polarity nearest its prior.
 
     prior_x_right : (N_left,) predicted right column (NaN: none), e.g. from :func:`disparity_prior`
