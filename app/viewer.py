@@ -72,7 +72,7 @@ def blueprint(subject_mm: tuple[float, float, float] = (90.0, 0.0, 700.0)):
     import rerun.blueprint as rrb
 
     x, y, z = subject_mm
-    eye = rrb.EyeControls3D(position=[x - 120.0, y - 160.0, z - 520.0], look_target=[x, y, z],
+    eye = rrb.EyeControls3D(position=[x - 70.0, y - 90.0, z - 330.0], look_target=[x, y, z],
                             eye_up=[0.0, -1.0, 0.0])
     return rrb.Blueprint(
         rrb.Vertical(
