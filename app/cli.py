@@ -28,12 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, help_text in COMMANDS.items():
-        try:
-            module = _load(name)
-        except ModuleNotFoundError as exc:  # TODO(integration): remove once every command lands
-            if exc.name != f"fringescan.commands.{name}":
-                raise
-            continue
+        module = _load(name)
         p = sub.add_parser(name, help=help_text, description=help_text)
         module.add_parser(p)
         p.set_defaults(_run=module.run)
