@@ -177,9 +177,32 @@ def texture_descriptors(white: np.ndarray, c: Crossings, widths: np.ndarray,
 
 
 @numba.njit(cache=True)
+def _pair_cost(a, b, lf, rf, lgl, lgr, rgl, rgr, tex_s, wid_s):
+    """Cost of pairing left crossing a with right crossing b: (texture cost, width cost, samples).
+
+    Texture: mean |difference| of the descriptors over the samples both on the object, capped at 3.
+    Width: the best of the two sides' log width ratios (an occlusion next to one crossing spoils
+    one side only), capped at 3.
+    """
+    tc = 0.0
+    nq = 0
+    for q in range(lf.shape[1]):
+        dq = lf[a, q] - rf[b, q]
+        if not np.isnan(dq):  # both samples on the object
+            tc += abs(dq)
+            nq += 1
+    c = min(tc / max(nq, 1) / tex_s, 3.0)
+    wc = 3.0
+    if lgl[a] > 0 and rgl[b] > 0:
+        wc = min(wc, abs(np.log(lgl[a] / rgl[b])) / wid_s)
+    if lgr[a] > 0 and rgr[b] > 0:
+        wc = min(wc, abs(np.log(lgr[a] / rgr[b])) / wid_s)
+    return c, wc, nq
+
+
+@numba.njit(cache=True)
 def _dp_rows(lx, lp, lrs, lw, lgl, lgr, lf, rx, rp, rrs, rw, rgl, rgr, rf, prior, occ, edge_frac, tex_s, wid_s, pri_s,
              dlo, dhi, rows, match):
-    k = lf.shape[1]
     for y in rows:
         la, lb = lrs[y], lrs[y + 1]
         ra, rb = rrs[y], rrs[y + 1]
@@ -212,20 +235,7 @@ def _dp_rows(lx, lp, lrs, lw, lgl, lgr, lf, rx, rp, rrs, rw, rgl, rgr, rf, prior
                 b = ra + j - 1
                 # outside the disparity window only skips are possible: the cell stays cheap
                 if lp[a] == rp[b] and rx[b] >= xlo and rx[b] <= xhi:
-                    tc = 0.0
-                    nq = 0
-                    for q in range(k):
-                        dq = lf[a, q] - rf[b, q]
-                        if not np.isnan(dq):  # both samples on the object
-                            tc += abs(dq)
-                            nq += 1
-                    c = min(tc / max(nq, 1) / tex_s, 3.0)
-                    # widths on each side; an occlusion next to one crossing spoils one side only
-                    wc = 3.0
-                    if lgl[a] > 0 and rgl[b] > 0:
-                        wc = min(wc, abs(np.log(lgl[a] / rgl[b])) / wid_s)
-                    if lgr[a] > 0 and rgr[b] > 0:
-                        wc = min(wc, abs(np.log(lgr[a] / rgr[b])) / wid_s)
+                    c, wc, nq = _pair_cost(a, b, lf, rf, lgl, lgr, rgl, rgr, tex_s, wid_s)
                     c += wc
                     if prior[a] == prior[a]:  # not NaN
                         hw = max(lw[a], 1.0)
@@ -665,19 +675,7 @@ def _grow_kernel(lx, lp, lrs, rx, rp, rrs, match, prior, hw, tol, dlo, dhi, used
             if best >= 0:
                 # the same evidence the row matcher weighs: close-up texture and fringe widths
                 b = best
-                tc = 0.0
-                nq = 0
-                for q in range(lf.shape[1]):
-                    dq = lf[a, q] - rf[b, q]
-                    if not np.isnan(dq):
-                        tc += abs(dq)
-                        nq += 1
-                c = min(tc / max(nq, 1) / tex_s, 3.0)
-                wc = 3.0
-                if lgl[a] > 0 and rgl[b] > 0:
-                    wc = min(wc, abs(np.log(lgl[a] / rgl[b])) / wid_s)
-                if lgr[a] > 0 and rgr[b] > 0:
-                    wc = min(wc, abs(np.log(lgr[a] / rgr[b])) / wid_s)
+                c, wc, nq = _pair_cost(a, b, lf, rf, lgl, lgr, rgl, rgr, tex_s, wid_s)
                 if nq == 0 or c + wc > max_cost:
                     best = -1
             if best >= 0:
