@@ -322,7 +322,7 @@ def match_rows(left: Crossings, right: Crossings, white_left: np.ndarray, white_
 
 def disparity_prior(left: Crossings, right: Crossings, match: np.ndarray, labels: np.ndarray | None = None,
                     rows_radius: int = 12, cols_radius_widths: float = 4.0, min_votes: int = 3,
-                    widths: np.ndarray | None = None) -> np.ndarray:
+                    widths: np.ndarray | None = None, need: np.ndarray | None = None) -> np.ndarray:
     """Robust expected right column of every left crossing from its neighbours' matches.
 
     With ``labels`` (fringe curves, see :func:`fringescan.core.axis.link_fringe_curves`), the
@@ -330,9 +330,11 @@ def disparity_prior(left: Crossings, right: Crossings, match: np.ndarray, labels
     varies slowly along a fringe even on a steep nose side.  Without (or where the curve has fewer
     than ``min_votes`` matches), those within ``rows_radius`` rows and ``cols_radius_widths`` local
     fringe widths.  The median of their disparities outvotes a row whose matcher slipped by a fringe.
+    need : optional (N_left,) bool, the crossings whose prior is wanted (the rest stay NaN).
     Returns (N_left,) float64, NaN where no neighbour matched.
     """
     out = np.full(len(left), np.nan)
+    need = np.ones(len(left), np.bool_) if need is None else np.asarray(need, np.bool_)
     ok = match >= 0
     if not ok.any():
         return out
@@ -340,76 +342,103 @@ def disparity_prior(left: Crossings, right: Crossings, match: np.ndarray, labels
     disp = np.where(ok, left.x - right.x[np.maximum(match, 0)], np.nan)
     if labels is not None:
         order = np.lexsort((rows, labels))
-        _curve_prior_kernel(order, np.asarray(labels, np.int64), rows, disp, left.x, rows_radius, min_votes, out)
+        _curve_prior_kernel(order, np.asarray(labels, np.int64), rows, disp, left.x, rows_radius, min_votes, need, out)
     widths = np.maximum(local_widths(left) if widths is None else widths, 1.0)
-    return _prior_kernel(left.x, rows, left.row_start, disp, widths, rows_radius, cols_radius_widths, min_votes, out)
+    return _prior_kernel(left.x, rows, left.row_start, disp, widths, rows_radius, cols_radius_widths, min_votes, need,
+                         out)
 
 
-@numba.njit(cache=True)
-def _curve_prior_kernel(order, labels, rows, disp, x, rr, min_votes, out):
+@numba.njit(cache=True, nogil=True)
+def _curve_prior_kernel(order, labels, rows, disp, x, rr, min_votes, need, out):
     # per fringe curve (crossings sorted by row), the median disparity of its matched crossings in a
     # window centred on the row: centred so that a trend along the fringe (a slanted surface) gives
-    # its value at the row, not a value pulled towards the curve's middle near its ends
+    # its value at the row, not a value pulled towards the curve's middle near its ends.  The curve's
+    # matched crossings are gathered once; each window is found by bisection in them.
     n = order.size
+    mrow = np.empty(n, np.int64)
+    mval = np.empty(n, np.float64)
     buf = np.empty(2 * rr + 2, np.float64)
     s = 0
     while s < n:
         e = s
         lab = labels[order[s]]
+        cnt_m = 0
         while e < n and labels[order[e]] == lab:
+            v = disp[order[e]]
+            if not np.isnan(v):
+                mrow[cnt_m] = rows[order[e]]
+                mval[cnt_m] = v
+                cnt_m += 1
             e += 1
-        y_first = rows[order[s]]
-        y_last = rows[order[e - 1]]
-        lo = s
-        for k in range(s, e):
-            a = order[k]
-            y = rows[a]
-            r = min(rr, y - y_first, y_last - y)
-            if r < 8:
-                r = min(rr, 8)  # too close to an end for a centred window: take a short one
-            while lo < e and rows[order[lo]] < y - r:
-                lo += 1
-            q = lo
-            while q > s and rows[order[q - 1]] >= y - r:
-                q -= 1
-            cnt = 0
-            while q < e and rows[order[q]] <= y + r:
-                v = disp[order[q]]
-                if not np.isnan(v) and cnt < buf.size:
-                    buf[cnt] = v
-                    cnt += 1
-                q += 1
-            if cnt >= min_votes:
-                out[a] = x[a] - _small_median(buf, cnt)
+        if cnt_m >= min_votes:
+            y_first = rows[order[s]]
+            y_last = rows[order[e - 1]]
+            for k in range(s, e):
+                a = order[k]
+                if not need[a]:
+                    continue
+                y = rows[a]
+                r = min(rr, y - y_first, y_last - y)
+                if r < 8:
+                    r = min(rr, 8)  # too close to an end for a centred window: take a short one
+                lo = np.searchsorted(mrow[:cnt_m], y - r)
+                hi = np.searchsorted(mrow[:cnt_m], y + r, side="right")
+                cnt = min(hi - lo, buf.size)
+                if cnt >= min_votes:
+                    for q in range(cnt):
+                        buf[q] = mval[lo + q]
+                    out[a] = x[a] - (_small_median(buf, cnt) if cnt <= 24 else np.median(buf[:cnt]))
         s = e
     return out
 
 
-@numba.njit(cache=True)
-def _prior_kernel(x, rows, rs, disp, widths, rr, cw, min_votes, out):
+@numba.njit(cache=True, nogil=True)
+def _prior_kernel(x, rows, rs, disp, widths, rr, cw, min_votes, need, out):
+    # the matched crossings alone, row by row, and for each row the next row holding any: a window of
+    # rows costs what it holds, not its height (a coarse pass matched one row in several)
     h = rs.size - 1
+    n = x.size
+    mrs = np.zeros(h + 1, np.int64)
+    mx = np.empty(n, np.float64)
+    md = np.empty(n, np.float64)
+    k = 0
+    for y in range(h):
+        for b in range(rs[y], rs[y + 1]):
+            if disp[b] == disp[b]:
+                mx[k] = x[b]
+                md[k] = disp[b]
+                k += 1
+        mrs[y + 1] = k
+    nxt = np.empty(h + 1, np.int64)
+    nxt[h] = h
+    for y in range(h - 1, -1, -1):
+        nxt[y] = y if mrs[y + 1] > mrs[y] else nxt[y + 1]
     buf = np.empty(4096, np.float64)
-    for a in range(x.size):
-        if out[a] == out[a]:
-            continue  # already set from its fringe curve
+    for a in range(n):
+        if out[a] == out[a] or not need[a]:
+            continue  # already set from its fringe curve, or not wanted
         y = rows[a]
         rad = cw * widths[a]
         cnt = 0
-        for yy in range(max(0, y - rr), min(h, y + rr + 1)):
-            b = rs[yy] + np.searchsorted(x[rs[yy]:rs[yy + 1]], x[a] - rad)
-            while b < rs[yy + 1] and x[b] <= x[a] + rad:
-                if disp[b] == disp[b] and cnt < 4096:
-                    buf[cnt] = disp[b]
+        yy = nxt[max(0, y - rr)]
+        y_end = min(h - 1, y + rr)
+        while yy <= y_end:
+            b = mrs[yy] + np.searchsorted(mx[mrs[yy]:mrs[yy + 1]], x[a] - rad)
+            while b < mrs[yy + 1] and mx[b] <= x[a] + rad:
+                if cnt < 4096:
+                    buf[cnt] = md[b]
                     cnt += 1
                 b += 1
+            yy = nxt[yy + 1]
         if cnt >= min_votes:
-            out[a] = x[a] - np.median(buf[:cnt])
+            out[a] = x[a] - (_small_median(buf, cnt) if cnt <= 24 else np.median(buf[:cnt]))
     return out
 
 
 def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, white_right: np.ndarray,
                     options: MatchOptions | None = None, coarse_rows: int = 160,
-                    window_widths: float = 3.0, masks: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+                    window_widths: float = 3.0, masks: tuple[np.ndarray, np.ndarray] | None = None,
+                    with_row_matches: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """Match change-overs in three passes, coarse rows first, then every row near what they agree on.
 
     1. Every few rows (about ``coarse_rows`` rows in all) with the full disparity range and the
@@ -419,7 +448,8 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
        that position as a prior cost and the close-up descriptor.
     3. A match further than half a half-period from the median of its own neighbours is dropped.
     masks : optional (left, right) (H, W) bool regions of interest for the texture descriptors.
-    Returns (N_left,) int64 partner index in ``right`` or -1.
+    Returns (N_left,) int64 partner index in ``right`` or -1; with ``with_row_matches`` also the
+    matches of the row passes alone, before growing (what a fit that must not see a grown slip uses).
     """
     from .axis import link_fringe_curves
 
@@ -432,7 +462,8 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
     o1 = dataclasses.replace(o, texture_scale=o.coarse_texture_scale)
     m1 = match_rows(left, right, white_left, white_right, o1, rows=coarse, features=feats)
     if (m1 >= 0).sum() < 20:
-        return match_rows(left, right, white_left, white_right, o1, features=feats)
+        m1 = match_rows(left, right, white_left, white_right, o1, features=feats)
+        return (m1, m1.copy()) if with_row_matches else m1
     # a long stretch of the fringe curve votes: a run of rows that slipped by a period together is
     # outvoted by the rest of the curve (the median of a smooth trend is its middle value)
     prior = disparity_prior(left, right, m1, labels, rows_radius=max(3 * step + 1, h // 8), widths=feats[0])
@@ -457,26 +488,32 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
         m2, _ = correct_fringe_order(left, right, m2, white_left, white_right, labels,
                                      disparity_range_px=o.disparity_range_px, z_threshold=o.order_z_threshold,
                                      widths=feats[0])
+    row_matches = m2.copy()
     # the long-curve prior cannot follow a steep bump (a nose sticks out by several half-periods of
     # disparity from the rest of its fringe): grow the matches from close neighbours along the curve
     for _ in range(o.grow_passes):
-        prior3 = disparity_prior(left, right, m2, labels, rows_radius=o.grow_rows_radius, widths=feats[0])
+        prior3 = disparity_prior(left, right, m2, labels, rows_radius=o.grow_rows_radius, widths=feats[0], need=m2 < 0)
         todo = (m2 < 0) & np.isfinite(prior3)
         if not todo.any():
             break
         m2, added = grow_matches(left, right, m2, prior3, hw, near, o.disparity_range_px, o.grow_tol_widths, o,
                                  o.grow_max_cost)
-        if added == 0:
+        m2, extended = extend_runs(left, right, m2, hw, near, prior3, o.disparity_range_px, options=o,
+                                   max_cost=o.grow_max_cost)
+        if added + extended == 0:
             break
     if o.order_correction and o.grow_passes > 0:
         m2, _ = correct_fringe_order(left, right, m2, white_left, white_right, labels,
                                      disparity_range_px=o.disparity_range_px, z_threshold=o.order_z_threshold,
                                      widths=feats[0])
-    prior2 = disparity_prior(left, right, m2, labels, cols_radius_widths=0.75, widths=feats[0])
+    prior2 = disparity_prior(left, right, m2, labels, cols_radius_widths=0.75, widths=feats[0], need=m2 >= 0)
     ok = m2 >= 0
     xr = right.x[np.maximum(m2, 0)]
     bad = ok & np.isfinite(prior2) & (np.abs(xr - prior2) > 0.5 * hw)
     m2[bad] = -1
+    if with_row_matches:
+        row_matches[row_matches != m2] = -1  # a row match the later passes moved or dropped is not kept
+        return m2, row_matches
     return m2
 
 
@@ -712,4 +749,77 @@ def grow_matches(left: Crossings, right: Crossings, match: np.ndarray, prior_x_r
                          np.asarray(prior_x_right, np.float64), np.maximum(np.asarray(half_widths, np.float64), 1.0),
                          float(tol_widths), float(lo), float(hi), used, lf, rf, lgl, lgr, rgl, rgr,
                          float(o.texture_scale), float(o.width_scale), float(max_cost))
+    return m, int(added)
+
+
+@numba.njit(cache=True, nogil=True)
+def _extend_kernel(lx, lp, lrs, rx, rp, rrs, match, prior, hw, step_tol, prior_tol, dlo, dhi, used, lf, rf, lgl, lgr,
+                   rgl, rgr, tex_s, wid_s, max_cost):
+    added = 0
+    h = lrs.size - 1
+    for y in range(h):
+        a0, a1 = lrs[y], lrs[y + 1]
+        b0, b1 = rrs[y], rrs[y + 1]
+        if b1 == b0:
+            continue
+        for direction in (1, -1):
+            a = a0 + 1 if direction == 1 else a1 - 2
+            while a0 <= a < a1:
+                prev = a - direction
+                if match[a] < 0 and prev >= a0 and prev < a1 and match[prev] >= 0:
+                    c = match[prev] + direction
+                    ok = b0 <= c < b1 and rp[c] == lp[a] and not used[c]
+                    if ok:
+                        # the next matched partner further along the row bounds the new one (ordering)
+                        q = a + direction
+                        while a0 <= q < a1 and match[q] < 0:
+                            q += direction
+                        if a0 <= q < a1 and (match[q] - c) * direction <= 0:
+                            ok = False
+                    if ok:
+                        d_new = lx[a] - rx[c]
+                        d_old = lx[prev] - rx[match[prev]]
+                        ok = d_new >= dlo and d_new <= dhi and abs(d_new - d_old) <= step_tol * hw[a]
+                    if ok and prior[a] == prior[a]:
+                        ok = abs(rx[c] - prior[a]) <= prior_tol * hw[a]
+                    if ok:
+                        tc, wc, nq = _pair_cost(a, c, lf, rf, lgl, lgr, rgl, rgr, tex_s, wid_s)
+                        ok = nq > 0 and tc + wc <= max_cost
+                    if ok:
+                        match[a] = c
+                        used[c] = True
+                        added += 1
+                a += direction
+    return added
+
+
+def extend_runs(left: Crossings, right: Crossings, match: np.ndarray, half_widths: np.ndarray, features: tuple,
+                prior_x_right: np.ndarray | None = None, disparity_range_px: tuple[float, float] = (-1e9, 1e9),
+                step_tol_widths: float = 0.75, prior_tol_widths: float = 0.9, options: MatchOptions | None = None,
+                max_cost: float = 1.6) -> tuple[np.ndarray, int]:
+    """Extend each row's runs of matches by fringe order: the crossing after a matched one is matched
+    to the right crossing after its partner.
+
+    Towards the rim of an object the disparity changes fast across fringes, so a prior from further
+    in misses, but the order of the fringes still holds on a continuous surface.  A proposal is taken
+    only where the disparity steps by at most ``step_tol_widths`` local half-periods from the matched
+    neighbour (no depth jump: an occlusion edge is not crossed), agrees with ``prior_x_right`` (the
+    crossings along its fringe curve, when known) within ``prior_tol_widths``, keeps the row's order,
+    stays in the disparity range and costs at most ``max_cost`` in close-up texture and widths
+    (``features`` from :func:`crossing_features` with ``near=True``).
+    Returns (new match (N_left,) int64, number of matches added).
+    """
+    o = options or MatchOptions()
+    _, lf, _, rf = features
+    lgl, lgr = side_gaps(left)
+    rgl, rgr = side_gaps(right)
+    m = np.asarray(match, np.int64).copy()
+    used = np.zeros(len(right), np.bool_)
+    used[m[m >= 0]] = True
+    prior = (np.full(len(left), np.nan) if prior_x_right is None else np.asarray(prior_x_right, np.float64))
+    lo, hi = disparity_range_px
+    added = _extend_kernel(left.x, left.polarity, left.row_start, right.x, right.polarity, right.row_start, m, prior,
+                           np.maximum(np.asarray(half_widths, np.float64), 1.0), float(step_tol_widths),
+                           float(prior_tol_widths), float(lo), float(hi), used, lf, rf, lgl, lgr, rgl, rgr,
+                           float(o.texture_scale), float(o.width_scale), float(max_cost))
     return m, int(added)
