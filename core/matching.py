@@ -43,7 +43,9 @@ class MatchOptions:
         (:func:`correct_fringe_order`).  order_z_threshold : standard errors its evidence must reach.
     grow_passes : extra passes that match what is left unmatched to the right crossing its matched
         neighbours along the fringe curve (within ``grow_rows_radius`` rows) predict, so steep bumps
-        (a nose) that the long-curve prior of the row matcher misses are not lost.
+        (a nose) that the long-curve prior of the row matcher misses are not lost.  Each pass also
+        extends the runs of matches along the rows by fringe order (:func:`extend_runs`, a pair costing
+        at most ``extend_max_cost``: the order and the smooth disparity step are the main evidence there).
     """
 
     occlusion_cost: float = 1.0
@@ -59,6 +61,7 @@ class MatchOptions:
     grow_rows_radius: int = 6
     grow_tol_widths: float = 0.3
     grow_max_cost: float = 1.6
+    extend_max_cost: float = 3.0
 
     def __post_init__(self) -> None:
         for name in ("occlusion_cost", "texture_scale", "coarse_texture_scale", "width_scale", "prior_scale"):
@@ -499,7 +502,7 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
         m2, added = grow_matches(left, right, m2, prior3, hw, near, o.disparity_range_px, o.grow_tol_widths, o,
                                  o.grow_max_cost)
         m2, extended = extend_runs(left, right, m2, hw, near, prior3, o.disparity_range_px, options=o,
-                                   max_cost=o.grow_max_cost)
+                                   max_cost=o.extend_max_cost)
         if added + extended == 0:
             break
     if o.order_correction and o.grow_passes > 0:
