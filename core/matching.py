@@ -93,7 +93,47 @@ def local_widths(c: Crossings, radius: int = 3) -> np.ndarray:
     return _widths_kernel(c.x, c.row_start, radius, out)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
+def _select(buf, k, r):
+    # the r-th smallest of buf[:k] (Hoare's quickselect, in place)
+    lo, hi = 0, k - 1
+    while lo < hi:
+        pivot = buf[(lo + hi) // 2]
+        i, j = lo, hi
+        while i <= j:
+            while buf[i] < pivot:
+                i += 1
+            while buf[j] > pivot:
+                j -= 1
+            if i <= j:
+                buf[i], buf[j] = buf[j], buf[i]
+                i += 1
+                j -= 1
+        if r <= j:
+            hi = j
+        elif r >= i:
+            lo = i
+        else:
+            break
+    return buf[r]
+
+
+@numba.njit(cache=True, nogil=True)
+def _median(buf, k):
+    """Median of buf[:k] (k >= 1), reordering it: insertion sort when short, else quickselect."""
+    if k <= 16:
+        return _small_median(buf, k)
+    hi = _select(buf, k, k // 2)
+    if k % 2 == 1:
+        return hi
+    # the lower middle is the largest of the values quickselect left below k // 2
+    lo = buf[0]
+    for q in range(1, k // 2):
+        lo = max(lo, buf[q])
+    return 0.5 * (lo + hi)
+
+
+@numba.njit(cache=True, nogil=True)
 def _small_median(buf, k):
     # insertion sort of the first k values (k is small): cheaper than np.median's copy and partition
     for i in range(1, k):
@@ -390,7 +430,7 @@ def _curve_prior_kernel(order, labels, rows, disp, x, rr, min_votes, need, out):
                 if cnt >= min_votes:
                     for q in range(cnt):
                         buf[q] = mval[lo + q]
-                    out[a] = x[a] - (_small_median(buf, cnt) if cnt <= 24 else np.median(buf[:cnt]))
+                    out[a] = x[a] - _median(buf, cnt)
         s = e
     return out
 
@@ -434,7 +474,7 @@ def _prior_kernel(x, rows, rs, disp, widths, rr, cw, min_votes, need, out):
                 b += 1
             yy = nxt[yy + 1]
         if cnt >= min_votes:
-            out[a] = x[a] - (_small_median(buf, cnt) if cnt <= 24 else np.median(buf[:cnt]))
+            out[a] = x[a] - _median(buf, cnt)
     return out
 
 
@@ -492,6 +532,7 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
                                      disparity_range_px=o.disparity_range_px, z_threshold=o.order_z_threshold,
                                      widths=feats[0])
     row_matches = m2.copy()
+    gaps = (side_gaps(left), side_gaps(right))
     # the long-curve prior cannot follow a steep bump (a nose sticks out by several half-periods of
     # disparity from the rest of its fringe): grow the matches from close neighbours along the curve
     for _ in range(o.grow_passes):
@@ -500,9 +541,9 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
         if not todo.any():
             break
         m2, added = grow_matches(left, right, m2, prior3, hw, near, o.disparity_range_px, o.grow_tol_widths, o,
-                                 o.grow_max_cost)
+                                 o.grow_max_cost, gaps=gaps)
         m2, extended = extend_runs(left, right, m2, hw, near, prior3, o.disparity_range_px, options=o,
-                                   max_cost=o.extend_max_cost)
+                                   max_cost=o.extend_max_cost, gaps=gaps)
         if added + extended == 0:
             break
     if o.order_correction and o.grow_passes > 0:
@@ -533,6 +574,67 @@ def _sample_rows(img: np.ndarray, y: np.ndarray, x: np.ndarray) -> np.ndarray:
     f = x - x0
     v = img[y, xi] * (1.0 - f) + img[y, xi + 1] * f
     return np.where(ok, v, np.nan)
+
+
+@numba.njit(cache=True, nogil=True)
+def _sample_row(img, y, x):
+    # linear interpolation along row y (NaN off the image)
+    w = img.shape[1]
+    if not (x >= 0.0):
+        return np.nan
+    x0 = int(np.floor(x))
+    if x0 >= w - 1:
+        return np.nan
+    f = x - x0
+    return img[y, x0] * (1.0 - f) + img[y, x0 + 1] * f
+
+
+@numba.njit(cache=True, nogil=True)
+def _order_costs_kernel(wl_img, wr_img, lx, rx, a, b, y, rrs, ra, nreg, lo_d, hi_d, ks, us):
+    """(K, M) cost of each interval (half-period a[i]..a[i]+1 on the left, partner b[i]) at each order
+    shift ks: mean |left white - gain * right white| over the samples at fractions ``us``, with a gain
+    per region and shift (NaN where fewer than 3 samples or no gain)."""
+    m, s, nk = a.size, us.size, ks.size
+    wl = np.empty((m, s))
+    wr = np.empty((nk, m, s))
+    sl = np.zeros((nk, nreg))
+    sr = np.zeros((nk, nreg))
+    n_right = rx.size
+    for i in range(m):
+        yy = y[i]
+        for q in range(s):
+            wl[i, q] = _sample_row(wl_img, yy, lx[a[i]] + us[q] * (lx[a[i] + 1] - lx[a[i]]))
+        for kk in range(nk):
+            b2 = b[i] + 2 * ks[kk]
+            good = b2 >= rrs[yy] and b2 + 1 < rrs[yy + 1]
+            b2c = min(max(b2, 0), n_right - 2)
+            d = lx[a[i]] - rx[b2c]
+            good = good and d >= lo_d and d <= hi_d
+            for q in range(s):
+                v = np.nan
+                if good:
+                    v = _sample_row(wr_img, yy, rx[b2c] + us[q] * (rx[b2c + 1] - rx[b2c]))
+                wr[kk, i, q] = v
+                if not np.isnan(v) and not np.isnan(wl[i, q]):
+                    sl[kk, ra[i]] += wl[i, q]
+                    sr[kk, ra[i]] += v
+    costs = np.full((nk, m), np.nan)
+    for kk in range(nk):
+        for i in range(m):
+            g = sr[kk, ra[i]]
+            if not g > 0:
+                continue
+            gain = sl[kk, ra[i]] / max(g, 1e-9)
+            tot = 0.0
+            cnt = 0
+            for q in range(s):
+                v = wr[kk, i, q]
+                if not np.isnan(v) and not np.isnan(wl[i, q]):
+                    tot += abs(wl[i, q] - gain * v)
+                    cnt += 1
+            if cnt >= 3:
+                costs[kk, i] = tot / cnt
+    return costs
 
 
 def match_regions(left: Crossings, right: Crossings, match: np.ndarray, labels: np.ndarray,
@@ -608,34 +710,10 @@ def correct_fringe_order(left: Crossings, right: Crossings, match: np.ndarray, w
     b = match[a]
     y = rows[a]
     ra = reg[a]
-    wl_img = np.asarray(white_left, np.float32)
-    wr_img = np.asarray(white_right, np.float32)
-    u = _ORDER_U[None, :]
-    xl = left.x[a, None] + u * (left.x[a + 1] - left.x[a])[:, None]
-    wl = _sample_rows(wl_img, y[:, None], xl)  # (M, S)
     lo_d, hi_d = disparity_range_px
     ks = np.arange(-shifts, shifts + 1)
-    wr = np.full((ks.size,) + wl.shape, np.nan)
-    for i, k in enumerate(ks):
-        b2 = b + 2 * k
-        inrow = (b2 >= rrs[y]) & (b2 + 1 < rrs[y + 1])
-        b2c = np.clip(b2, 0, len(right) - 2)
-        xr = right.x[b2c, None] + u * (right.x[b2c + 1] - right.x[b2c])[:, None]
-        d = left.x[a] - right.x[b2c]
-        good = inrow & (d >= lo_d) & (d <= hi_d)
-        wr[i] = np.where(good[:, None], _sample_rows(wr_img, y[:, None], xr), np.nan)
-    # per-region gain of each order (the views may differ in exposure), then per-interval cost
-    base = np.isfinite(wl)
-    costs = np.full((ks.size, a.size), np.nan)
-    for i in range(ks.size):
-        m = base & np.isfinite(wr[i])
-        sl = np.bincount(ra, np.where(m, wl, 0).sum(1), nreg)
-        sr = np.bincount(ra, np.where(m, wr[i], 0).sum(1), nreg)
-        gain = np.where(sr > 0, sl / np.maximum(sr, 1e-9), np.nan)
-        dif = np.abs(wl - gain[ra, None] * wr[i])
-        with np.errstate(invalid="ignore"):
-            cnt = m.sum(1)
-            costs[i] = np.where(cnt >= 3, np.where(m, dif, 0).sum(1) / np.maximum(cnt, 1), np.nan)
+    costs = _order_costs_kernel(np.asarray(white_left, np.float32), np.asarray(white_right, np.float32), left.x, right.x,
+                                a, b, y, rrs, ra, nreg, float(lo_d), float(hi_d), ks, _ORDER_U)
     i0 = int(np.flatnonzero(ks == 0)[0])
     shift_of = np.zeros(nreg, np.int64)
     best_mean = np.zeros(nreg)
@@ -729,9 +807,10 @@ def _grow_kernel(lx, lp, lrs, rx, rp, rrs, match, prior, hw, tol, dlo, dhi, used
 def grow_matches(left: Crossings, right: Crossings, match: np.ndarray, prior_x_right: np.ndarray,
                  half_widths: np.ndarray, features: tuple, disparity_range_px: tuple[float, float] = (-1e9, 1e9),
                  tol_widths: float = 0.3, options: MatchOptions | None = None,
-                 max_cost: float = 1.6) -> tuple[np.ndarray, int]:
+                 max_cost: float = 1.6, gaps: tuple | None = None) -> tuple[np.ndarray, int]:
     """Match each unmatched left crossing to the free right crossing of its polarity nearest its prior.
 
+    gaps : optional (side_gaps(left), side_gaps(right)), computed once by a caller that calls often.
     prior_x_right : (N_left,) predicted right column (NaN: none), e.g. from :func:`disparity_prior`
     of the matched neighbours.  A partner is taken only within ``tol_widths`` local half-periods of
     the prediction (the next crossing of the same polarity is two half-periods away, so the choice is
@@ -742,8 +821,7 @@ def grow_matches(left: Crossings, right: Crossings, match: np.ndarray, prior_x_r
     """
     o = options or MatchOptions()
     _, lf, _, rf = features
-    lgl, lgr = side_gaps(left)
-    rgl, rgr = side_gaps(right)
+    (lgl, lgr), (rgl, rgr) = gaps if gaps is not None else (side_gaps(left), side_gaps(right))
     m = np.asarray(match, np.int64).copy()
     used = np.zeros(len(right), np.bool_)
     used[m[m >= 0]] = True
@@ -799,7 +877,7 @@ def _extend_kernel(lx, lp, lrs, rx, rp, rrs, match, prior, hw, step_tol, prior_t
 def extend_runs(left: Crossings, right: Crossings, match: np.ndarray, half_widths: np.ndarray, features: tuple,
                 prior_x_right: np.ndarray | None = None, disparity_range_px: tuple[float, float] = (-1e9, 1e9),
                 step_tol_widths: float = 0.75, prior_tol_widths: float = 0.9, options: MatchOptions | None = None,
-                max_cost: float = 1.6) -> tuple[np.ndarray, int]:
+                max_cost: float = 1.6, gaps: tuple | None = None) -> tuple[np.ndarray, int]:
     """Extend each row's runs of matches by fringe order: the crossing after a matched one is matched
     to the right crossing after its partner.
 
@@ -809,13 +887,12 @@ def extend_runs(left: Crossings, right: Crossings, match: np.ndarray, half_width
     neighbour (no depth jump: an occlusion edge is not crossed), agrees with ``prior_x_right`` (the
     crossings along its fringe curve, when known) within ``prior_tol_widths``, keeps the row's order,
     stays in the disparity range and costs at most ``max_cost`` in close-up texture and widths
-    (``features`` from :func:`crossing_features` with ``near=True``).
+    (``features`` from :func:`crossing_features` with ``near=True``); ``gaps`` as in :func:`grow_matches`.
     Returns (new match (N_left,) int64, number of matches added).
     """
     o = options or MatchOptions()
     _, lf, _, rf = features
-    lgl, lgr = side_gaps(left)
-    rgl, rgr = side_gaps(right)
+    (lgl, lgr), (rgl, rgr) = gaps if gaps is not None else (side_gaps(left), side_gaps(right))
     m = np.asarray(match, np.int64).copy()
     used = np.zeros(len(right), np.bool_)
     used[m[m >= 0]] = True
