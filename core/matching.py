@@ -478,6 +478,23 @@ def _prior_kernel(x, rows, rs, disp, widths, rr, cw, min_votes, need, out):
     return out
 
 
+@numba.njit(cache=True, nogil=True)
+def _near_mask(x, rows, rs, seeds, widths, rr, cw):
+    """(N,) bool: crossings within ``rr`` rows and ``cw`` local widths of a seed (its prior neighbourhood)."""
+    h = rs.size - 1
+    out = np.zeros(x.size, np.bool_)
+    for a in range(x.size):
+        if not seeds[a]:
+            continue
+        rad = cw * widths[a]
+        for yy in range(max(0, rows[a] - rr), min(h, rows[a] + rr + 1)):
+            b = rs[yy] + np.searchsorted(x[rs[yy]:rs[yy + 1]], x[a] - rad)
+            while b < rs[yy + 1] and x[b] <= x[a] + rad:
+                out[b] = True
+                b += 1
+    return out
+
+
 def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, white_right: np.ndarray,
                     options: MatchOptions | None = None, coarse_rows: int = 160,
                     window_widths: float = 3.0, masks: tuple[np.ndarray, np.ndarray] | None = None,
@@ -535,10 +552,14 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
     gaps = (side_gaps(left), side_gaps(right))
     # the long-curve prior cannot follow a steep bump (a nose sticks out by several half-periods of
     # disparity from the rest of its fringe): grow the matches from close neighbours along the curve
+    # (each pass recomputes the prior only near the matches the last one added: elsewhere it is unchanged)
+    prior3 = np.full(len(left), np.nan)
+    need = m2 < 0
     for _ in range(o.grow_passes):
-        prior3 = disparity_prior(left, right, m2, labels, rows_radius=o.grow_rows_radius, widths=feats[0], need=m2 < 0)
-        todo = (m2 < 0) & np.isfinite(prior3)
-        if not todo.any():
+        fresh = disparity_prior(left, right, m2, labels, rows_radius=o.grow_rows_radius, widths=feats[0], need=need)
+        prior3[need] = fresh[need]
+        before = m2
+        if not ((m2 < 0) & np.isfinite(prior3)).any():
             break
         m2, added = grow_matches(left, right, m2, prior3, hw, near, o.disparity_range_px, o.grow_tol_widths, o,
                                  o.grow_max_cost, gaps=gaps)
@@ -546,6 +567,8 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
                                    max_cost=o.extend_max_cost, gaps=gaps)
         if added + extended == 0:
             break
+        need = (m2 < 0) & _near_mask(left.x, left.rows, left.row_start, (m2 >= 0) & (before < 0), hw,
+                                     o.grow_rows_radius, 4.0)
     if o.order_correction and o.grow_passes > 0:
         m2, _ = correct_fringe_order(left, right, m2, white_left, white_right, labels,
                                      disparity_range_px=o.disparity_range_px, z_threshold=o.order_z_threshold,
