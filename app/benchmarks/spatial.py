@@ -65,6 +65,31 @@ def sgbm_points(result, frame, rig, num_disp_px: int | None = None) -> tuple[np.
     return pts[np.all(np.isfinite(pts), axis=1)], ms
 
 
+def _modulation_classes(points: np.ndarray, surf: np.ndarray, truth, frame) -> str:
+    """Share of the visible, lit surface in classes of measured fringe modulation and how much of each
+    class has a point within 1 mm: a surface lit at grazing incidence or dark (hair) shows fringes
+    below the read noise, which no decoder can recover."""
+    from scipy.spatial import cKDTree
+
+    from fringescan.sim.metrics import modulation_at
+
+    if len(surf) == 0:
+        return "no surface"
+    with np.errstate(invalid="ignore"):
+        mod = np.fmin(modulation_at(surf, frame, truth.sim_rig, "left"), modulation_at(surf, frame, truth.sim_rig, "right"))
+    if len(points):
+        d, _ = cKDTree(np.asarray(points, np.float64)).query(surf, distance_upper_bound=1.0)
+        covered = np.isfinite(d)
+    else:
+        covered = np.zeros(len(surf), bool)
+    parts = []
+    for lo, hi in ((-np.inf, 1.0), (1.0, 2.5), (2.5, 4.0), (4.0, 10.0), (10.0, np.inf)):
+        sel = (mod >= lo) & (mod < hi)
+        name = f"<{hi:g}" if lo == -np.inf else (f">={lo:g}" if hi == np.inf else f"{lo:g}-{hi:g}")
+        parts.append(f"{name} DN {100 * sel.mean():.1f}% (covered {100 * covered[sel].mean() if sel.any() else 0:.0f}%)")
+    return ", ".join(parts)
+
+
 def run(args: argparse.Namespace) -> None:
     import resource
 
@@ -123,6 +148,8 @@ def run(args: argparse.Namespace) -> None:
                 print(f"  sparse: {sparse_score.line()}")
                 print(f"  completeness on the surface with modulation >= 4 DN in both views "
                       f"({100 * len(usable) / max(1, len(surf)):.1f}% of it): {100 * comp_u:.2f}%")
+                print("  visible-lit surface by fringe modulation (the lower of the two views): "
+                      + _modulation_classes(res.cloud.points, surf, truth, frame))
                 if extras:
                     print("  sphere: " + ", ".join(f"{k} {v:+.4f}" for k, v in extras.items()))
                 print(f"  axis  : {axis_err:.5f} rad from truth" + (f" ({res.axis.n_planes} fringe planes)"

@@ -13,6 +13,8 @@ def add_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--size", nargs=2, type=int, default=(1600, 1200), metavar=("W", "H"))
     p.add_argument("--frames", type=int, default=3, help="frames per measurement")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--case", dest="cases", action="append", metavar="NAME",
+                   help="spatial: only this case (plane, sphere, head, hard-head); repeatable")
 
 
 def run(args: argparse.Namespace) -> int:
