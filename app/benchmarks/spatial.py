@@ -105,7 +105,12 @@ def run(args: argparse.Namespace) -> None:
 
     size = tuple(args.size)
     frames = max(1, int(args.frames))
-    cases = [c for c in CASES if not getattr(args, "cases", None) or c[0] in args.cases]
+    wanted = getattr(args, "cases", None) or []
+    unknown = sorted(set(wanted) - {c[0] for c in CASES})
+    if unknown:
+        raise SystemExit(f"bench spatial: unknown case(s) {', '.join(unknown)}; "
+                         f"choose from {', '.join(c[0] for c in CASES)}")
+    cases = [c for c in CASES if not wanted or c[0] in wanted]
     print(f"spatial reconstruction, {size[0]}x{size[1]}, {frames} frame(s) per case, seed {args.seed}; "
           f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (wall times are inflated by it)")
     with tempfile.TemporaryDirectory(prefix="fringescan-bench-") as tmp:
