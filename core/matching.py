@@ -72,6 +72,15 @@ class MatchOptions:
             raise ValueError(f"MatchOptions.disparity_range_px must be (min, max) with min < max, got {(lo, hi)}")
 
 
+def log_side_gaps(c: Crossings) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`side_gaps` as logarithms (what the width cost compares), NaN where there is no neighbour."""
+    out = []
+    for g in side_gaps(c):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            out.append(np.where(g > 0, np.log(np.maximum(g, 1e-30)), np.nan).astype(np.float32))
+    return out[0], out[1]
+
+
 def side_gaps(c: Crossings) -> tuple[np.ndarray, np.ndarray]:
     """(gap to the previous crossing, gap to the next) on the same row, (N,) float32 px; 0 where none."""
     x = c.x
@@ -174,13 +183,13 @@ def _descriptor_kernel(img, mask, x, rows, hw, ox, oy, out):
             for xo in ox:
                 xx = x[a] + xo * hw[a]
                 if not (0.0 <= yy <= h - 1.001 and 0.0 <= xx <= w - 1.001):
-                    out[a, k] = np.nan  # off the image: no evidence either way
+                    out[a, k] = -1.0  # off the image: no evidence either way
                     k += 1
                     continue
                 if not mask[int(yy + 0.5), int(xx + 0.5)]:
                     # off the lit object: what lies there differs between the views (a limb, the
                     # background), so it is no evidence either way
-                    out[a, k] = np.nan
+                    out[a, k] = -1.0
                     k += 1
                     continue
                 y0 = int(yy)
@@ -195,7 +204,8 @@ def _descriptor_kernel(img, mask, x, rows, hw, ox, oy, out):
                 k += 1
         mean = max(tot / max(cnt, 1), 1.0)  # grey levels: a black patch is not amplified into noise
         for q in range(k):
-            out[a, q] /= mean
+            if out[a, q] >= 0.0:
+                out[a, q] /= mean
     return out
 
 
@@ -206,7 +216,8 @@ def texture_descriptors(white: np.ndarray, c: Crossings, widths: np.ndarray,
     Samples sit at multiples of the local half-period across the fringe and a few rows along it, so
     the descriptor is the same in both views whatever the fringe width and the camera gain; wide
     enough that smooth texture still tells a fringe from the one a period away.  Samples off
-    ``mask`` (the object's lit region) or the image are NaN and left out of the comparison.
+    ``mask`` (the object's lit region) or the image are -1 (samples are never negative) and left
+    out of the comparison: a sentinel rather than NaN keeps the comparison loop free of branches.
     near : the short-span descriptor (for matching once the alignment is known).
     """
     ox, oy = (_NEAR_X, _NEAR_Y) if near else (_OFFSETS_X, _OFFSETS_Y)
@@ -219,27 +230,30 @@ def texture_descriptors(white: np.ndarray, c: Crossings, widths: np.ndarray,
                               ox.astype(np.float64), oy.astype(np.float64), out)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _pair_cost(a, b, lf, rf, lgl, lgr, rgl, rgr, tex_s, wid_s):
     """Cost of pairing left crossing a with right crossing b: (texture cost, width cost, samples).
 
-    Texture: mean |difference| of the descriptors over the samples both on the object, capped at 3.
-    Width: the best of the two sides' log width ratios (an occlusion next to one crossing spoils
-    one side only), capped at 3.
+    Texture: mean |difference| of the descriptors over the samples both on the object (>= 0), capped
+    at 3.  Width: the best of the two sides' log width ratios (an occlusion next to one crossing
+    spoils one side only), capped at 3; ``lgl`` etc. are log gaps, NaN where there is no neighbour.
     """
     tc = 0.0
     nq = 0
     for q in range(lf.shape[1]):
-        dq = lf[a, q] - rf[b, q]
-        if not np.isnan(dq):  # both samples on the object
-            tc += abs(dq)
-            nq += 1
+        u = lf[a, q]
+        v = rf[b, q]
+        both = (u >= 0.0) & (v >= 0.0)
+        tc += both * abs(u - v)
+        nq += both
     c = min(tc / max(nq, 1) / tex_s, 3.0)
     wc = 3.0
-    if lgl[a] > 0 and rgl[b] > 0:
-        wc = min(wc, abs(np.log(lgl[a] / rgl[b])) / wid_s)
-    if lgr[a] > 0 and rgr[b] > 0:
-        wc = min(wc, abs(np.log(lgr[a] / rgr[b])) / wid_s)
+    t = abs(lgl[a] - rgl[b])  # NaN (compares false) where a side has no neighbour
+    if t < 3.0 * wid_s:
+        wc = t / wid_s
+    t = abs(lgr[a] - rgr[b])
+    if t < wc * wid_s:
+        wc = t / wid_s
     return c, wc, nq
 
 
@@ -315,9 +329,11 @@ def _dp_rows(lx, lp, lrs, lw, lgl, lgr, lf, rx, rp, rrs, rw, rgl, rgr, rf, prior
 
 
 def crossing_features(left: Crossings, right: Crossings, white_left: np.ndarray, white_right: np.ndarray,
-                      masks: tuple[np.ndarray, np.ndarray] | None = None, near: bool = False):
-    """(left widths, left descriptors, right widths, right descriptors) for :func:`match_rows`."""
-    lw, rw = local_widths(left), local_widths(right)
+                      masks: tuple[np.ndarray, np.ndarray] | None = None, near: bool = False,
+                      widths: tuple[np.ndarray, np.ndarray] | None = None):
+    """(left widths, left descriptors, right widths, right descriptors) for :func:`match_rows`
+    (``widths``: the two local widths if already known)."""
+    lw, rw = widths if widths is not None else (local_widths(left), local_widths(right))
     ml, mr = masks if masks is not None else (None, None)
     return (lw, texture_descriptors(white_left, left, lw, ml, near), rw,
             texture_descriptors(white_right, right, rw, mr, near))
@@ -355,8 +371,8 @@ def match_rows(left: Crossings, right: Crossings, white_left: np.ndarray, white_
         dlo = np.maximum(dlo, np.nan_to_num(np.asarray(disparity_window_px[0], np.float64), nan=-np.inf))
         dhi = np.minimum(dhi, np.nan_to_num(np.asarray(disparity_window_px[1], np.float64), nan=np.inf))
     rows = (np.arange(left.row_start.size - 1) if rows is None else np.asarray(rows, np.int64))
-    lgl, lgr = side_gaps(left)
-    rgl, rgr = side_gaps(right)
+    lgl, lgr = log_side_gaps(left)
+    rgl, rgr = log_side_gaps(right)
     return _dp_rows(left.x, left.polarity, left.row_start, lw, lgl, lgr, lf, right.x, right.polarity,
                     right.row_start, rw, rgl, rgr, rf, prior, o.occlusion_cost, o.edge_skip_fraction,
                     o.texture_scale, o.width_scale, o.prior_scale,
@@ -365,7 +381,8 @@ def match_rows(left: Crossings, right: Crossings, white_left: np.ndarray, white_
 
 def disparity_prior(left: Crossings, right: Crossings, match: np.ndarray, labels: np.ndarray | None = None,
                     rows_radius: int = 12, cols_radius_widths: float = 4.0, min_votes: int = 3,
-                    widths: np.ndarray | None = None, need: np.ndarray | None = None) -> np.ndarray:
+                    widths: np.ndarray | None = None, need: np.ndarray | None = None,
+                    curve_order: np.ndarray | None = None) -> np.ndarray:
     """Robust expected right column of every left crossing from its neighbours' matches.
 
     With ``labels`` (fringe curves, see :func:`fringescan.core.axis.link_fringe_curves`), the
@@ -374,6 +391,7 @@ def disparity_prior(left: Crossings, right: Crossings, match: np.ndarray, labels
     than ``min_votes`` matches), those within ``rows_radius`` rows and ``cols_radius_widths`` local
     fringe widths.  The median of their disparities outvotes a row whose matcher slipped by a fringe.
     need : optional (N_left,) bool, the crossings whose prior is wanted (the rest stay NaN).
+    curve_order : optional ``np.lexsort((left.rows, labels))`` when the caller has it already.
     Returns (N_left,) float64, NaN where no neighbour matched.
     """
     out = np.full(len(left), np.nan)
@@ -384,7 +402,7 @@ def disparity_prior(left: Crossings, right: Crossings, match: np.ndarray, labels
     rows = left.rows
     disp = np.where(ok, left.x - right.x[np.maximum(match, 0)], np.nan)
     if labels is not None:
-        order = np.lexsort((rows, labels))
+        order = np.lexsort((rows, labels)) if curve_order is None else curve_order
         _curve_prior_kernel(order, np.asarray(labels, np.int64), rows, disp, left.x, rows_radius, min_votes, need, out)
     widths = np.maximum(local_widths(left) if widths is None else widths, 1.0)
     return _prior_kernel(left.x, rows, left.row_start, disp, widths, rows_radius, cols_radius_widths, min_votes, need,
@@ -516,6 +534,7 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
     o = options or MatchOptions()
     h = left.row_start.size - 1
     labels = link_fringe_curves(left.x, left.polarity, left.row_start)
+    order = np.lexsort((left.rows, labels))  # crossings by curve, then row: every prior pass walks it
     step = max(1, h // max(1, coarse_rows))
     coarse = np.arange(step // 2, h, step)
     feats = crossing_features(left, right, white_left, white_right, masks)
@@ -526,7 +545,8 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
         return (m1, m1.copy()) if with_row_matches else m1
     # a long stretch of the fringe curve votes: a run of rows that slipped by a period together is
     # outvoted by the rest of the curve (the median of a smooth trend is its middle value)
-    prior = disparity_prior(left, right, m1, labels, rows_radius=max(3 * step + 1, h // 8), widths=feats[0])
+    prior = disparity_prior(left, right, m1, labels, rows_radius=max(3 * step + 1, h // 8), widths=feats[0],
+                            curve_order=order)
     hw = np.maximum(feats[0], 1.0)
     ok1 = m1 >= 0
     d1 = left.x[ok1] - right.x[m1[ok1]]
@@ -540,23 +560,24 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
     hi[has] = dp[has] + window_widths * hw[has]
     # the final pass follows the prior: close-up texture, and a row's end skips cost as much as
     # interior ones again (the prior, not the skip price, now keeps runs from slipping)
-    near = crossing_features(left, right, white_left, white_right, masks, near=True)
+    near = crossing_features(left, right, white_left, white_right, masks, near=True, widths=(feats[0], feats[2]))
     o2 = dataclasses.replace(o, edge_skip_fraction=1.0)
     m2 = match_rows(left, right, white_left, white_right, o2, prior_x_right=prior, disparity_window_px=(lo, hi),
                     features=near)
     if o.order_correction:
         m2, _ = correct_fringe_order(left, right, m2, white_left, white_right, labels,
                                      disparity_range_px=o.disparity_range_px, z_threshold=o.order_z_threshold,
-                                     widths=feats[0])
+                                     widths=feats[0], curve_order=order)
     row_matches = m2.copy()
-    gaps = (side_gaps(left), side_gaps(right))
+    gaps = (log_side_gaps(left), log_side_gaps(right))
     # the long-curve prior cannot follow a steep bump (a nose sticks out by several half-periods of
     # disparity from the rest of its fringe): grow the matches from close neighbours along the curve
     # (each pass recomputes the prior only near the matches the last one added: elsewhere it is unchanged)
     prior3 = np.full(len(left), np.nan)
     need = m2 < 0
     for _ in range(o.grow_passes):
-        fresh = disparity_prior(left, right, m2, labels, rows_radius=o.grow_rows_radius, widths=feats[0], need=need)
+        fresh = disparity_prior(left, right, m2, labels, rows_radius=o.grow_rows_radius, widths=feats[0], need=need,
+                                curve_order=order)
         prior3[need] = fresh[need]
         before = m2
         if not ((m2 < 0) & np.isfinite(prior3)).any():
@@ -572,8 +593,9 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
     if o.order_correction and o.grow_passes > 0:
         m2, _ = correct_fringe_order(left, right, m2, white_left, white_right, labels,
                                      disparity_range_px=o.disparity_range_px, z_threshold=o.order_z_threshold,
-                                     widths=feats[0])
-    prior2 = disparity_prior(left, right, m2, labels, cols_radius_widths=0.75, widths=feats[0], need=m2 >= 0)
+                                     widths=feats[0], curve_order=order)
+    prior2 = disparity_prior(left, right, m2, labels, cols_radius_widths=0.75, widths=feats[0], need=m2 >= 0,
+                             curve_order=order)
     ok = m2 >= 0
     xr = right.x[np.maximum(m2, 0)]
     bad = ok & np.isfinite(prior2) & (np.abs(xr - prior2) > 0.5 * hw)
@@ -661,12 +683,14 @@ def _order_costs_kernel(wl_img, wr_img, lx, rx, a, b, y, rrs, ra, nreg, lo_d, hi
 
 
 def match_regions(left: Crossings, right: Crossings, match: np.ndarray, labels: np.ndarray,
-                  widths: np.ndarray | None = None, max_jump_widths: float = 0.5) -> np.ndarray:
+                  widths: np.ndarray | None = None, max_jump_widths: float = 0.5,
+                  curve_order: np.ndarray | None = None) -> np.ndarray:
     """(N_left,) int64 region label of each matched left crossing (-1 where unmatched).
 
     A region is a set of matches that hold together without a fringe-order jump: neighbours on a
     row matched to neighbouring right crossings, and neighbours along a fringe curve whose
     disparities differ by less than ``max_jump_widths`` local half-periods.
+    curve_order : optional ``np.lexsort((left.rows, labels))`` when the caller has it already.
     """
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
@@ -681,7 +705,7 @@ def match_regions(left: Crossings, right: Crossings, match: np.ndarray, labels: 
     disp = np.where(ok, left.x - right.x[np.maximum(match, 0)], np.nan)
     a = np.flatnonzero((rows[:-1] == rows[1:]) & ok[:-1] & ok[1:] & (match[1:] == match[:-1] + 1))
     e1 = (a, a + 1)
-    order = np.lexsort((rows, labels))
+    order = np.lexsort((rows, labels)) if curve_order is None else curve_order
     s0, s1 = order[:-1], order[1:]
     with np.errstate(invalid="ignore"):
         v = ((labels[s0] == labels[s1]) & (rows[s1] - rows[s0] <= 2) & ok[s0] & ok[s1]
@@ -699,7 +723,8 @@ def match_regions(left: Crossings, right: Crossings, match: np.ndarray, labels: 
 def correct_fringe_order(left: Crossings, right: Crossings, match: np.ndarray, white_left: np.ndarray,
                          white_right: np.ndarray, labels: np.ndarray, shifts: int = 2,
                          disparity_range_px: tuple[float, float] = (-1e9, 1e9), min_intervals: int = 20,
-                         z_threshold: float = 4.0, widths: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
+                         z_threshold: float = 4.0, widths: np.ndarray | None = None,
+                         curve_order: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
     """Re-decide the fringe order of every region of matches from the texture of the whole region.
 
     A fringe cannot be told from the one a period away by the fringes themselves; a row matcher
@@ -715,11 +740,12 @@ def correct_fringe_order(left: Crossings, right: Crossings, match: np.ndarray, w
     white_left, white_right : (H, W) rectified white images, grey levels.
     labels : fringe curve labels of the left crossings (:func:`fringescan.core.axis.link_fringe_curves`).
     disparity_range_px : allowed ``x_left - x_right``; an order that leaves it is not considered.
+    curve_order : as in :func:`match_regions`.
     Returns (corrected match (N_left,) int64, info dict: regions, shifted (regions moved), moved (crossings moved)).
     """
     match = np.asarray(match, np.int64).copy()
     info = {"regions": 0, "shifted": 0, "moved": 0}
-    reg = match_regions(left, right, match, labels, widths)
+    reg = match_regions(left, right, match, labels, widths, curve_order=curve_order)
     nreg = int(reg.max()) + 1 if (reg >= 0).any() else 0
     info["regions"] = nreg
     if nreg == 0:
@@ -833,7 +859,7 @@ def grow_matches(left: Crossings, right: Crossings, match: np.ndarray, prior_x_r
                  max_cost: float = 1.6, gaps: tuple | None = None) -> tuple[np.ndarray, int]:
     """Match each unmatched left crossing to the free right crossing of its polarity nearest its prior.
 
-    gaps : optional (side_gaps(left), side_gaps(right)), computed once by a caller that calls often.
+    gaps : optional (log_side_gaps(left), log_side_gaps(right)), computed once by a caller that calls often.
     prior_x_right : (N_left,) predicted right column (NaN: none), e.g. from :func:`disparity_prior`
     of the matched neighbours.  A partner is taken only within ``tol_widths`` local half-periods of
     the prediction (the next crossing of the same polarity is two half-periods away, so the choice is
@@ -844,7 +870,7 @@ def grow_matches(left: Crossings, right: Crossings, match: np.ndarray, prior_x_r
     """
     o = options or MatchOptions()
     _, lf, _, rf = features
-    (lgl, lgr), (rgl, rgr) = gaps if gaps is not None else (side_gaps(left), side_gaps(right))
+    (lgl, lgr), (rgl, rgr) = gaps if gaps is not None else (log_side_gaps(left), log_side_gaps(right))
     m = np.asarray(match, np.int64).copy()
     used = np.zeros(len(right), np.bool_)
     used[m[m >= 0]] = True
@@ -915,7 +941,7 @@ def extend_runs(left: Crossings, right: Crossings, match: np.ndarray, half_width
     """
     o = options or MatchOptions()
     _, lf, _, rf = features
-    (lgl, lgr), (rgl, rgr) = gaps if gaps is not None else (side_gaps(left), side_gaps(right))
+    (lgl, lgr), (rgl, rgr) = gaps if gaps is not None else (log_side_gaps(left), log_side_gaps(right))
     m = np.asarray(match, np.int64).copy()
     used = np.zeros(len(right), np.bool_)
     used[m[m >= 0]] = True
