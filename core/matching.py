@@ -382,7 +382,7 @@ def match_rows(left: Crossings, right: Crossings, white_left: np.ndarray, white_
 def disparity_prior(left: Crossings, right: Crossings, match: np.ndarray, labels: np.ndarray | None = None,
                     rows_radius: int = 12, cols_radius_widths: float = 4.0, min_votes: int = 3,
                     widths: np.ndarray | None = None, need: np.ndarray | None = None,
-                    curve_order: np.ndarray | None = None) -> np.ndarray:
+                    curve_order: np.ndarray | None = None, fallback_rows_radius: int | None = None) -> np.ndarray:
     """Robust expected right column of every left crossing from its neighbours' matches.
 
     With ``labels`` (fringe curves, see :func:`fringescan.core.axis.link_fringe_curves`), the
@@ -392,6 +392,9 @@ def disparity_prior(left: Crossings, right: Crossings, match: np.ndarray, labels
     fringe widths.  The median of their disparities outvotes a row whose matcher slipped by a fringe.
     need : optional (N_left,) bool, the crossings whose prior is wanted (the rest stay NaN).
     curve_order : optional ``np.lexsort((left.rows, labels))`` when the caller has it already.
+    fallback_rows_radius : rows of the neighbourhood without curves (default ``rows_radius``): a long
+        stretch of one fringe curve outvotes a slip, but a tall window of other fringes mixes in the
+        disparities of rows far away (a slanted surface) and biases the prior.
     Returns (N_left,) float64, NaN where no neighbour matched.
     """
     out = np.full(len(left), np.nan)
@@ -405,7 +408,8 @@ def disparity_prior(left: Crossings, right: Crossings, match: np.ndarray, labels
         order = np.lexsort((rows, labels)) if curve_order is None else curve_order
         _curve_prior_kernel(order, np.asarray(labels, np.int64), rows, disp, left.x, rows_radius, min_votes, need, out)
     widths = np.maximum(local_widths(left) if widths is None else widths, 1.0)
-    return _prior_kernel(left.x, rows, left.row_start, disp, widths, rows_radius, cols_radius_widths, min_votes, need,
+    rr_fb = rows_radius if fallback_rows_radius is None else int(fallback_rows_radius)
+    return _prior_kernel(left.x, rows, left.row_start, disp, widths, rr_fb, cols_radius_widths, min_votes, need,
                          out)
 
 
@@ -546,7 +550,7 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
     # a long stretch of the fringe curve votes: a run of rows that slipped by a period together is
     # outvoted by the rest of the curve (the median of a smooth trend is its middle value)
     prior = disparity_prior(left, right, m1, labels, rows_radius=max(3 * step + 1, h // 8), widths=feats[0],
-                            curve_order=order)
+                            curve_order=order, fallback_rows_radius=max(6, 2 * step))
     hw = np.maximum(feats[0], 1.0)
     ok1 = m1 >= 0
     d1 = left.x[ok1] - right.x[m1[ok1]]
