@@ -328,6 +328,110 @@ def _dp_rows(lx, lp, lrs, lw, lgl, lgr, lf, rx, rp, rrs, rw, rgl, rgr, rf, prior
     return match
 
 
+@numba.njit(cache=True, nogil=True)
+def _dp_rows_sparse(lx, lp, lrs, lw, lgl, lgr, lf, rx, rp, rrs, rw, rgl, rgr, rf, prior, occ, edge_frac, tex_s, wid_s,
+                    pri_s, dlo, dhi, rows, match):
+    # The row DP of _dp_rows over its candidate pairs only (same polarity, inside the disparity
+    # window): a path's cost is its match costs plus occ per interior skip and oe per skip before
+    # the first or after the last match, so the best path ending in pair (i, j) is
+    #   F(i, j) = c(i, j) + min(lead(i, j), occ (i + j) + min over i' < i, j' < j of G(i', j')),
+    #   G = F - occ (i' + j' + 2),
+    # a prefix minimum over j kept in a Fenwick tree while i advances.  With narrow windows (the
+    # passes after the first) this costs the candidates, not the n x m cells.
+    oe = edge_frac * occ
+    for y in rows:
+        la, lb = lrs[y], lrs[y + 1]
+        ra, rb = rrs[y], rrs[y + 1]
+        n = lb - la
+        m = rb - ra
+        if n == 0 or m == 0:
+            continue
+        # candidates, in order of i then j
+        cap = 16 * n + 16
+        ci = np.empty(cap, np.int64)
+        cj = np.empty(cap, np.int64)
+        cf = np.empty(cap, np.float64)
+        k = 0
+        for i in range(n):
+            a = la + i
+            xlo = lx[a] - dhi[a]
+            xhi = lx[a] - dlo[a]
+            j0 = np.searchsorted(rx[ra:rb], xlo)
+            j1 = np.searchsorted(rx[ra:rb], xhi, side="right")
+            for j in range(j0, j1):
+                b = ra + j
+                if lp[a] != rp[b]:
+                    continue
+                c, wc, nq = _pair_cost(a, b, lf, rf, lgl, lgr, rgl, rgr, tex_s, wid_s)
+                c += wc
+                if prior[a] == prior[a]:  # not NaN
+                    hw = max(lw[a], 1.0)
+                    c += min(abs(rx[b] - prior[a]) / (hw * pri_s), 3.0)
+                if k == cap:  # wide windows: grow the candidate buffers
+                    cap *= 2
+                    ci2, cj2, cf2 = np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(cap, np.float64)
+                    ci2[:k] = ci[:k]
+                    cj2[:k] = cj[:k]
+                    cf2[:k] = cf[:k]
+                    ci, cj, cf = ci2, cj2, cf2
+                ci[k] = i
+                cj[k] = j
+                cf[k] = c
+                k += 1
+        if k == 0:
+            continue
+        # Fenwick tree over j (1-based) of (min G, candidate index) for the candidates of earlier rows i
+        tv = np.full(m + 1, np.inf)
+        ti = np.full(m + 1, -1, np.int64)
+        F = np.empty(k, np.float64)
+        pred = np.empty(k, np.int64)
+        s = 0
+        best_end = (n + m) * oe  # nothing matched
+        best_k = -1
+        while s < k:
+            e = s
+            while e < k and ci[e] == ci[s]:
+                e += 1
+            for q in range(s, e):
+                i, j = ci[q], cj[q]
+                # leading skips: along one border at oe, then inside at occ
+                a_, b_ = i, j
+                lead = min(oe * a_ + occ * b_, oe * b_ + occ * a_)
+                g = np.inf
+                gi = -1
+                p = j  # prefix j' < j: tree positions 1..j
+                while p > 0:
+                    if tv[p] < g:
+                        g = tv[p]
+                        gi = ti[p]
+                    p -= p & (-p)
+                via = occ * (i + j) + g
+                if via < lead:
+                    F[q] = cf[q] + via
+                    pred[q] = gi
+                else:
+                    F[q] = cf[q] + lead
+                    pred[q] = -1
+                t = F[q] + ((n - 1 - i) + (m - 1 - j)) * oe
+                if t < best_end - 1e-12:
+                    best_end = t
+                    best_k = q
+            for q in range(s, e):
+                gq = F[q] - occ * (ci[q] + cj[q] + 2)
+                p = cj[q] + 1
+                while p <= m:
+                    if gq < tv[p]:
+                        tv[p] = gq
+                        ti[p] = q
+                    p += p & (-p)
+            s = e
+        q = best_k
+        while q >= 0:
+            match[la + ci[q]] = ra + cj[q]
+            q = pred[q]
+    return match
+
+
 def crossing_features(left: Crossings, right: Crossings, white_left: np.ndarray, white_right: np.ndarray,
                       masks: tuple[np.ndarray, np.ndarray] | None = None, near: bool = False,
                       widths: tuple[np.ndarray, np.ndarray] | None = None):
@@ -373,10 +477,13 @@ def match_rows(left: Crossings, right: Crossings, white_left: np.ndarray, white_
     rows = (np.arange(left.row_start.size - 1) if rows is None else np.asarray(rows, np.int64))
     lgl, lgr = log_side_gaps(left)
     rgl, rgr = log_side_gaps(right)
-    return _dp_rows(left.x, left.polarity, left.row_start, lw, lgl, lgr, lf, right.x, right.polarity,
-                    right.row_start, rw, rgl, rgr, rf, prior, o.occlusion_cost, o.edge_skip_fraction,
-                    o.texture_scale, o.width_scale, o.prior_scale,
-                    dlo, dhi, rows, match)
+    # the same optimum two ways: over all n x m cells when most pairs are candidates (the full range),
+    # over the candidate pairs alone when a window leaves a few per crossing (cost linear in them)
+    dp = _dp_rows_sparse if disparity_window_px is not None else _dp_rows
+    return dp(left.x, left.polarity, left.row_start, lw, lgl, lgr, lf, right.x, right.polarity,
+              right.row_start, rw, rgl, rgr, rf, prior, o.occlusion_cost, o.edge_skip_fraction,
+              o.texture_scale, o.width_scale, o.prior_scale,
+              dlo, dhi, rows, match)
 
 
 def disparity_prior(left: Crossings, right: Crossings, match: np.ndarray, labels: np.ndarray | None = None,

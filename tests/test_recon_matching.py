@@ -72,3 +72,37 @@ def test_extend_runs_stops_at_an_occlusion(seed):
     assert np.all((m < 0) | (m == part))
     assert np.mean(m[(kk > 20) & (kk < 24)] == part[(kk > 20) & (kk < 24)]) > 0.95
     assert np.all(m[(kk == 24) | (kk == 25)] < 0)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_candidate_dp_equals_the_full_dp(seed):
+    # the row DP over candidate pairs only finds the same optimum as the one over all n x m cells,
+    # whatever the windows, priors and edge-skip price
+    from fringescan.core.matching import _dp_rows, _dp_rows_sparse, log_side_gaps
+
+    rng = np.random.default_rng(seed)
+    rows_l, pol_l, rows_r, pol_r = [], [], [], []
+    for _ in range(40):
+        n, m = rng.integers(0, 40, 2)
+        rows_l.append(np.sort(rng.uniform(0, 400, n)))
+        pol_l.append(rng.choice([-1, 1], n))
+        rows_r.append(np.sort(rng.uniform(0, 400, m)))
+        pol_r.append(rng.choice([-1, 1], m))
+    L, R = _crossings(rows_l, pol_l), _crossings(rows_r, pol_r)
+    lf = rng.uniform(0, 2, (len(L), 9)).astype(np.float32)
+    rf = rng.uniform(0, 2, (len(R), 9)).astype(np.float32)
+    lf[rng.random(lf.shape) < 0.1] = -1.0  # samples off the object
+    rf[rng.random(rf.shape) < 0.1] = -1.0
+    lw, rw = local_widths(L), local_widths(R)
+    (lgl, lgr), (rgl, rgr) = log_side_gaps(L), log_side_gaps(R)
+    prior = np.where(rng.random(len(L)) < 0.5, L.x - rng.uniform(0, 60, len(L)), np.nan)
+    centre = rng.uniform(0, 60, len(L))
+    half = rng.uniform(2, 80, len(L))
+    rows = np.arange(40)
+    for edge_frac in (0.8, 1.0):
+        args = (L.x, L.polarity, L.row_start, lw, lgl, lgr, lf, R.x, R.polarity, R.row_start, rw, rgl, rgr, rf,
+                prior, 1.0, edge_frac, 1.5, 2.0, 8.0, centre - half, centre + half, rows)  # cheap pairs: many matches
+        full = _dp_rows(*args, np.full(len(L), -1, np.int64))
+        sparse = _dp_rows_sparse(*args, np.full(len(L), -1, np.int64))
+        assert (full >= 0).sum() > 50
+        np.testing.assert_array_equal(full, sparse)
