@@ -172,9 +172,9 @@ def _widths_kernel(x, rs, radius, out):
 
 
 @numba.njit(cache=True)
-def _descriptor_kernel(img, mask, x, rows, hw, ox, oy, out):
+def _descriptor_kernel(img, mask, x, rows, hw, ox, oy, which, out):
     h, w = img.shape
-    for a in range(x.size):
+    for a in which:
         tot = 0.0
         cnt = 0
         k = 0
@@ -210,7 +210,8 @@ def _descriptor_kernel(img, mask, x, rows, hw, ox, oy, out):
 
 
 def texture_descriptors(white: np.ndarray, c: Crossings, widths: np.ndarray,
-                        mask: np.ndarray | None = None, near: bool = False) -> np.ndarray:
+                        mask: np.ndarray | None = None, near: bool = False,
+                        rows: np.ndarray | None = None) -> np.ndarray:
     """(N, K) float32 gain-normalised samples of the white image around each crossing.
 
     Samples sit at multiples of the local half-period across the fringe and a few rows along it, so
@@ -219,15 +220,23 @@ def texture_descriptors(white: np.ndarray, c: Crossings, widths: np.ndarray,
     ``mask`` (the object's lit region) or the image are -1 (samples are never negative) and left
     out of the comparison: a sentinel rather than NaN keeps the comparison loop free of branches.
     near : the short-span descriptor (for matching once the alignment is known).
+    rows : optional image rows whose crossings are wanted; the others get no samples (-1).
     """
     ox, oy = (_NEAR_X, _NEAR_Y) if near else (_OFFSETS_X, _OFFSETS_Y)
     out = np.empty((len(c), ox.size * oy.size), np.float32)
     if len(c) == 0:
         return out
+    if rows is None:
+        which = np.arange(len(c))
+    else:
+        out[:] = -1.0
+        rs = c.row_start
+        rows = np.asarray(rows, np.int64)
+        which = np.concatenate([np.arange(rs[y], rs[y + 1]) for y in rows]) if rows.size else np.zeros(0, np.int64)
     hw = np.maximum(np.asarray(widths, np.float64), 1.0)
     m = np.ones(white.shape, np.bool_) if mask is None else np.asarray(mask, np.bool_)
     return _descriptor_kernel(np.asarray(white, np.float32), m, c.x, c.rows.astype(np.float64), hw,
-                              ox.astype(np.float64), oy.astype(np.float64), out)
+                              ox.astype(np.float64), oy.astype(np.float64), which.astype(np.int64), out)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -434,13 +443,14 @@ def _dp_rows_sparse(lx, lp, lrs, lw, lgl, lgr, lf, rx, rp, rrs, rw, rgl, rgr, rf
 
 def crossing_features(left: Crossings, right: Crossings, white_left: np.ndarray, white_right: np.ndarray,
                       masks: tuple[np.ndarray, np.ndarray] | None = None, near: bool = False,
-                      widths: tuple[np.ndarray, np.ndarray] | None = None):
+                      widths: tuple[np.ndarray, np.ndarray] | None = None, rows: np.ndarray | None = None):
     """(left widths, left descriptors, right widths, right descriptors) for :func:`match_rows`
-    (``widths``: the two local widths if already known)."""
+    (``widths``: the two local widths if already known; ``rows``: only the crossings of these rows
+    get descriptors)."""
     lw, rw = widths if widths is not None else (local_widths(left), local_widths(right))
     ml, mr = masks if masks is not None else (None, None)
-    return (lw, texture_descriptors(white_left, left, lw, ml, near), rw,
-            texture_descriptors(white_right, right, rw, mr, near))
+    return (lw, texture_descriptors(white_left, left, lw, ml, near, rows), rw,
+            texture_descriptors(white_right, right, rw, mr, near, rows))
 
 
 def match_rows(left: Crossings, right: Crossings, white_left: np.ndarray, white_right: np.ndarray,
@@ -648,10 +658,12 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
     order = np.lexsort((left.rows, labels))  # crossings by curve, then row: every prior pass walks it
     step = max(1, h // max(1, coarse_rows))
     coarse = np.arange(step // 2, h, step)
-    feats = crossing_features(left, right, white_left, white_right, masks)
+    # the wide descriptors serve the coarse rows only (unless the coarse pass fails and every row runs)
+    feats = crossing_features(left, right, white_left, white_right, masks, rows=coarse)
     o1 = dataclasses.replace(o, texture_scale=o.coarse_texture_scale)
     m1 = match_rows(left, right, white_left, white_right, o1, rows=coarse, features=feats)
     if (m1 >= 0).sum() < 20:
+        feats = crossing_features(left, right, white_left, white_right, masks, widths=(feats[0], feats[2]))
         m1 = match_rows(left, right, white_left, white_right, o1, features=feats)
         return (m1, m1.copy()) if with_row_matches else m1
     # a long stretch of the fringe curve votes: a run of rows that slipped by a period together is
