@@ -7,16 +7,22 @@ an empty cloud and says why in ``warnings``.
 from __future__ import annotations
 
 import dataclasses
+import os
+import threading
 import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
+from typing import TypeVar
 
+import cv2
 import numpy as np
 
 from .core.axis import ProjectorAxis, estimate_axis, link_fringe_curves
 from .core.dense import DenseOptions, half_period_phase, match_dense, smooth_disparity
 from .core.fringes import find_crossings, fringe_maps, sine_lut_from_response
 from .core.fusion import fuse_maps, left_right_consistent, remove_outliers
-from .core.localize import region_of_interest
+from .core.localize import detect_face, finite_box, keep_rows, modulation_mask, region_from
 from .core.matching import MatchOptions, match_crossings
 from .core.records import DenseMaps, PointCloud, StereoFrame
 from .core.rectify import (
@@ -34,7 +40,8 @@ class ReconstructionOptions:
     """Everything the spatial reconstruction can be told.
 
     depth_range_mm : (near, far) depths accepted for matches, mm (only bounds the search).
-    min_modulation : fringe modulation ``Ia`` (grey levels) below which pixels are not decoded.
+    min_modulation : fringe modulation ``Ia`` (grey levels) below which pixels are not decoded (2.5: dark
+        hair still decodes, and a black frame does not).
     use_face : localise the face on the white image (else: the well-modulated region only).
     linearise : "auto" (use rig.response_lut unless the session says the patterns were
         pre-compensated), True, or False.
@@ -42,15 +49,18 @@ class ReconstructionOptions:
         disparity they agree on); at least the image height makes the first pass use every row.
     lr_tolerance_px : a dense pixel is kept when the other view's map holds its disparity within this.
     dense : bool, compute the intra-fringe dense maps (else the cloud is the sparse one).
+    threads : 1 or 2; with 2 the left and right views' independent work runs side by side (one
+        view on the calling thread, the other on a small shared pool thread).
     """
 
     depth_range_mm: tuple[float, float] = (150.0, 4000.0)
-    min_modulation: float = 4.0
+    min_modulation: float = 2.5
     use_face: bool = True
     linearise: str | bool = "auto"
     coarse_rows: int = 160
     lr_tolerance_px: float = 0.5
     dense: bool = True
+    threads: int = 2
     match: MatchOptions = field(default_factory=MatchOptions)
     dense_options: DenseOptions = field(default_factory=DenseOptions)
 
@@ -60,6 +70,8 @@ class ReconstructionOptions:
             raise ValueError(f"depth_range_mm must be (near, far) with 0 < near < far, got {self.depth_range_mm}")
         if self.linearise not in ("auto", True, False):
             raise ValueError(f"linearise must be 'auto', True or False, got {self.linearise!r}")
+        if self.threads not in (1, 2):
+            raise ValueError(f"threads must be 1 or 2, got {self.threads!r}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -90,18 +102,59 @@ class FrameResult:
         return len(self.cloud) / max(1, len(self.sparse))
 
 
-_RECT_CACHE: list[tuple[Rig, Rectification]] = []
+_RECT_CACHE: list[tuple[Rig, Rectification, dict[str, np.ndarray]]] = []
+_RECT_LOCK = threading.Lock()
+
+
+def _rectification_entry(rig: Rig) -> tuple[Rectification, dict[str, np.ndarray]]:
+    with _RECT_LOCK:
+        for r, rect, inner in _RECT_CACHE:
+            if r is rig:
+                return rect, inner
+    rect = compute_rectification(rig)
+    # each view's decodable pixels: fixed for the rig, so eroded once here rather than every frame
+    inner = {cam: _inner(rectified_valid(rect, cam, getattr(rig, cam).size)) for cam in ("left", "right")}
+    with _RECT_LOCK:
+        _RECT_CACHE.append((rig, rect, inner))
+        del _RECT_CACHE[:-4]
+    return rect, inner
 
 
 def rectification_for(rig: Rig) -> Rectification:
     """The rig's rectification, computed once per Rig object (kept for the last 4 rigs)."""
-    for r, rect in _RECT_CACHE:
-        if r is rig:
-            return rect
-    rect = compute_rectification(rig)
-    _RECT_CACHE.append((rig, rect))
-    del _RECT_CACHE[:-4]
-    return rect
+    return _rectification_entry(rig)[0]
+
+
+_POOL: ThreadPoolExecutor | None = None
+_POOL_PID = 0
+_POOL_LOCK = threading.Lock()
+_T = TypeVar("_T")
+_U = TypeVar("_U")
+
+
+def _pool() -> ThreadPoolExecutor:
+    """The shared two-thread pool (made again in a child process: threads do not survive a fork)."""
+    global _POOL, _POOL_PID
+    with _POOL_LOCK:
+        if _POOL is None or _POOL_PID != os.getpid():
+            _POOL = ThreadPoolExecutor(2, thread_name_prefix="fringescan-view")
+            _POOL_PID = os.getpid()
+        return _POOL
+
+
+def _both(threads: int, left: Callable[[], _T], right: Callable[[], _U]) -> tuple[_T, _U]:
+    """``(left(), right())``; with two threads ``right`` runs on the pool while ``left`` runs here.
+
+    The work must release the GIL to overlap (OpenCV calls, numba kernels with ``nogil=True``).
+    """
+    if threads < 2:
+        return left(), right()
+    fut = _pool().submit(right)
+    try:
+        a = left()
+    finally:
+        wait([fut])  # never leave the other view's work running behind an error
+    return a, fut.result()
 
 
 class _Clock:
@@ -120,7 +173,7 @@ def _texture_rgb(img: np.ndarray) -> np.ndarray:
     if a.dtype == np.uint16:
         a = (a >> 8).astype(np.uint8)
     if a.ndim == 2:
-        a = np.repeat(a[..., None], 3, axis=2)
+        a = cv2.cvtColor(np.ascontiguousarray(a), cv2.COLOR_GRAY2RGB)  # 4x faster than np.repeat
     return a
 
 
@@ -138,19 +191,19 @@ def _empty(index: int, rect, clock: _Clock, warnings: list[str], shape=None) -> 
 
 def _inner(mask: np.ndarray, margin_px: int = 3) -> np.ndarray:
     """The mask shrunk by a margin: the last pixels before the image edge hold cut fringes."""
-    import cv2
-
     k = np.ones((2 * margin_px + 1, 2 * margin_px + 1), np.uint8)
     return cv2.erode(mask.astype(np.uint8), k, borderType=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
 
 
-def _crop(mask: np.ndarray, pad: int) -> tuple[int, int, int, int]:
-    """(y0, y1, x0, x1) bounding box of a mask grown by ``pad`` pixels (whole image if empty)."""
-    h, w = mask.shape
-    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
-    if rows.size == 0:
+def _crop(boxes: list[tuple[int, int, int, int]], shape: tuple[int, int], pad: int) -> tuple[int, int, int, int]:
+    """(y0, y1, x0, x1) bounding box of (x0, y0, x1, y1) boxes grown by ``pad`` pixels (whole image if all empty)."""
+    h, w = shape
+    boxes = [b for b in boxes if b[2] > b[0]]
+    if not boxes:
         return 0, h, 0, w
-    return (max(0, rows[0] - pad), min(h, rows[-1] + 1 + pad), max(0, cols[0] - pad), min(w, cols[-1] + 1 + pad))
+    x0, y0 = min(b[0] for b in boxes), min(b[1] for b in boxes)
+    x1, y1 = max(b[2] for b in boxes), max(b[3] for b in boxes)
+    return max(0, y0 - pad), min(h, y1 + pad), max(0, x0 - pad), min(w, x1 + pad)
 
 
 def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptions | None = None,
@@ -172,35 +225,38 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
                              f"rig.json says {want[0]}x{want[1]}")
     clock = _Clock()
     warnings: list[str] = []
-    rect = rectification_for(rig)
+    rect, inner = _rectification_entry(rig)
     clock.lap("rectify_setup")
+    nt = o.threads
+
+    def per_view(fn: Callable[[str], _T]) -> dict[str, _T]:
+        # the two views at once; each stage's lap is then the wall time of both together
+        left, right = _both(nt, lambda: fn("left"), lambda: fn("right"))
+        return {"left": left, "right": right}
 
     # --- rectify and decode the fringes
-    views = {}
     sine_lut = None
     meta = session_meta or {}
     proj_meta = meta.get("projector") if isinstance(meta.get("projector"), dict) else {}
     pre = bool(meta.get("precompensated") or proj_meta.get("precompensated"))
     if rig.response_lut is not None and (o.linearise is True or (o.linearise == "auto" and not pre)):
         sine_lut = sine_lut_from_response(rig.response_lut)
-    for cam in ("left", "right"):
-        tri = getattr(frame, cam)
-        r = rectify_images(rect, cam, dict(tri.items()))  # the triplet in one remap
-        views[cam] = (r, _inner(rectified_valid(rect, cam, getattr(rig, cam).size)))
+    # the triplet in one remap
+    views = per_view(lambda cam: rectify_images(rect, cam, dict(getattr(frame, cam).items())))
     clock.lap("rectify")
-    fms, regions = {}, {}
-    for cam in ("left", "right"):
-        r = views[cam][0]
-        fm = fringe_maps(r["pos"], r["neg"], r["white"], sine_lut)
-        fms[cam] = fm
+    fms = per_view(lambda cam: fringe_maps(views[cam]["pos"], views[cam]["neg"], views[cam]["white"], sine_lut))
     clock.lap("phase")
-    # the face is looked for in the left view; the right view keeps its lit region on the same rows
-    regions["left"] = region_of_interest(fms["left"].white, np.where(views["left"][1], fms["left"].modulation, 0),
-                                         use_face=o.use_face, min_modulation=o.min_modulation)
+
+    # the face is looked for in the left view; the right view keeps its lit region on the same rows.
+    # The detector (the longest part) runs here while the pool finds both lit regions.
+    def lit_masks() -> dict[str, np.ndarray]:
+        return {c: modulation_mask(np.where(inner[c], fms[c].modulation, 0), min_modulation=o.min_modulation)
+                for c in ("left", "right")}
+
+    face, lit = _both(nt, lambda: detect_face(fms["left"].white) if o.use_face else None, lit_masks)
+    regions = {"left": region_from(lit["left"], face)}
     lb = regions["left"].box
-    regions["right"] = region_of_interest(fms["right"].white, np.where(views["right"][1], fms["right"].modulation, 0),
-                                          use_face=False, min_modulation=o.min_modulation,
-                                          rows=(lb[1], lb[3]) if regions["left"].method == "face" else None)
+    regions["right"] = region_from(keep_rows(lit["right"], (lb[1], lb[3]) if regions["left"].method == "face" else None))
     clock.lap("localize")
     h, w = rect.size[1], rect.size[0]
     if any(regions[c].method == "empty" for c in regions):
@@ -208,7 +264,7 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
         return _empty(frame.index, rect, clock, warnings, (h, w))
 
     # --- sparse: change-overs, row matching, triangulation
-    cross = {c: find_crossings(fms[c], regions[c].mask, min_modulation=o.min_modulation) for c in fms}
+    cross = per_view(lambda c: find_crossings(fms[c], regions[c].mask, min_modulation=o.min_modulation))
     clock.lap("crossings")
     if min(len(cross["left"]), len(cross["right"])) < 10:
         warnings.append(f"frame {frame.index}: too few fringe change-overs "
@@ -218,8 +274,9 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     f, B = rect.focal_px, rect.baseline_mm
     off = rect.cx_left - rect.cx_right
     mo = dataclasses.replace(o.match, disparity_range_px=(f * B / far + off, f * B / near + off))
-    match = match_crossings(cross["left"], cross["right"], fms["left"].white, fms["right"].white, mo,
-                            coarse_rows=o.coarse_rows, masks=(regions["left"].mask, regions["right"].mask))
+    match, row_match = match_crossings(cross["left"], cross["right"], fms["left"].white, fms["right"].white, mo,
+                                       coarse_rows=o.coarse_rows, masks=(regions["left"].mask, regions["right"].mask),
+                                       with_row_matches=True)
     clock.lap("matching")
     ok = match >= 0
     if ok.sum() < 10:
@@ -231,9 +288,11 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     sparse = sparse_all[ok].astype(np.float32)
     clock.lap("triangulate")
 
-    # --- projector axis from the fringe curves
+    # --- projector axis from the fringe curves, on the row matcher's matches: the ones grown later
+    # (rims, steep sides) are right as a rule, but a slip among them tilts a fringe plane
     labels = link_fringe_curves(cross["left"].x, cross["left"].polarity, cross["left"].row_start)
-    axis = estimate_axis(sparse_all, labels, min_extent_mm=max(5.0, 0.02 * float(np.ptp(sparse[:, 1]))))
+    axis_pts = np.where((row_match >= 0)[:, None], sparse_all, np.nan)
+    axis = estimate_axis(axis_pts, labels, min_extent_mm=max(5.0, 0.02 * float(np.ptp(sparse[:, 1]))))
     if axis is None:
         warnings.append(f"frame {frame.index}: projector axis not estimated (too few fringe planes)")
     clock.lap("axis")
@@ -245,36 +304,45 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
 
     # --- dense: intra-fringe phase, matched both ways, smoothed, triangulated
     do = o.dense_options
-    ph = {c: half_period_phase(fms[c].sine, cross[c], do, fms[c].modulation, o.min_modulation) for c in fms}
+    ph = per_view(lambda c: half_period_phase(fms[c].sine, cross[c], do, fms[c].modulation, o.min_modulation))
     clock.lap("dense_phase")
     inv = np.full(len(cross["right"]), -1, np.int64)
     inv[match[ok]] = np.flatnonzero(ok)
-    xr_of_l, w_l = match_dense(ph["left"], cross["left"], cross["right"], ph["right"], match)
-    xl_of_r, w_r = match_dense(ph["right"], cross["right"], cross["left"], ph["left"], inv)
+    def dense_match(a: str, b: str, match_ab: np.ndarray):
+        x_b, wgt = match_dense(ph[a], cross[a], cross[b], ph[b], match_ab)
+        return x_b, wgt, finite_box(x_b)
+
+    (xr_of_l, w_l, box_l), (xl_of_r, w_r, box_r) = _both(nt, lambda: dense_match("left", "right", match),
+                                                         lambda: dense_match("right", "left", inv))
     clock.lap("dense_match")
     # the dense maps only live inside the matched rows and columns: work on that crop
-    y0, y1, x0, x1 = _crop(np.isfinite(xr_of_l) | np.isfinite(xl_of_r), pad=2)
+    y0, y1, x0, x1 = _crop([box_l, box_r], xr_of_l.shape, pad=2)
     xs = np.arange(x0, x1, dtype=np.float64)[None, :]
     sl = (slice(y0, y1), slice(x0, x1))
-    disp_l = remove_outliers(xs - xr_of_l[sl])
-    disp_r = remove_outliers(xl_of_r[sl] - xs)
-    disp_l = smooth_disparity(disp_l, w_l[sl], do.smooth_radius_px, do.edge_px, do.smooth_order)
-    disp_r = smooth_disparity(disp_r, w_r[sl], do.smooth_radius_px, do.edge_px, do.smooth_order)
+    # a pixel on a jump stays only where it continues the kept surface (not the rim of a dropped island)
+    disp_l, disp_r = _both(
+        nt, lambda: smooth_disparity(remove_outliers(xs - xr_of_l[sl], attach_px=do.edge_px), w_l[sl],
+                                     do.smooth_radius_px, do.edge_px, do.smooth_order),
+        lambda: smooth_disparity(remove_outliers(xl_of_r[sl] - xs, attach_px=do.edge_px), w_r[sl],
+                                 do.smooth_radius_px, do.edge_px, do.smooth_order))
     clock.lap("dense_smooth")
     # each view must confirm the other's disparity (crop offsets cancel: both share x0)
     ok_l, ok_r = left_right_consistent(disp_l, disp_r, o.lr_tolerance_px)
     disp_l[~ok_l] = np.nan
     disp_r[~ok_r] = np.nan
     clock.lap("fusion")
-    maps, disparity = {}, {}
-    for cam, disp in (("left", disp_l), ("right", disp_r)):
+    crop_disp = {"left": disp_l, "right": disp_r}
+
+    def dense_points(cam: str):
         # one pass over the crop: points, validity (positive disparity, beyond the near limit) and
         # the full-grid disparity
-        xyz, valid, disparity[cam] = disparity_map_points(rect, disp, (y0, x0), cam, near)
-        maps[cam] = DenseMaps(xyz, _texture_rgb(views[cam][0]["white"]), valid)
+        xyz, valid, full = disparity_map_points(rect, crop_disp[cam], (y0, x0), cam, near)
+        return DenseMaps(xyz, _texture_rgb(views[cam]["white"]), valid), full
+
+    dense = per_view(dense_points)
+    maps = {c: dense[c][0] for c in dense}
+    disparity = {c: dense[c][1] for c in dense}
     clock.lap("dense_triangulate")
-    xs = np.arange(w, dtype=np.float64)[None, :]
-    disp_r = disparity["right"]
     disp_l = disparity["left"]
     cloud = fuse_maps(maps, disp_l)
     # the sparse cloud keeps the change-overs the dense map confirms (a wrong match there is an
@@ -287,4 +355,4 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     clock.lap("fusion")
     clock.ms["total"] = sum(clock.ms.values())
     return FrameResult(frame.index, cloud, maps, sparse, axis, clock.ms, warnings, rect,
-                       {"left": disp_l, "right": disp_r})
+                       {"left": disp_l, "right": disparity["right"]})

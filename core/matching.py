@@ -155,7 +155,7 @@ def _small_median(buf, k):
     return buf[k // 2] if k % 2 == 1 else 0.5 * (buf[k // 2 - 1] + buf[k // 2])
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _widths_kernel(x, rs, radius, out):
     buf = np.empty(2 * radius + 2)
     for y in range(rs.size - 1):
@@ -171,7 +171,7 @@ def _widths_kernel(x, rs, radius, out):
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _descriptor_kernel(img, mask, x, rows, hw, ox, oy, which, out):
     h, w = img.shape
     for a in which:
@@ -266,7 +266,7 @@ def _pair_cost(a, b, lf, rf, lgl, lgr, rgl, rgr, tex_s, wid_s):
     return c, wc, nq
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _dp_rows(lx, lp, lrs, lw, lgl, lgr, lf, rx, rp, rrs, rw, rgl, rgr, rf, prior, occ, edge_frac, tex_s, wid_s, pri_s,
              dlo, dhi, rows, match):
     for y in rows:
@@ -926,7 +926,7 @@ def correct_fringe_order(left: Crossings, right: Crossings, match: np.ndarray, w
     return match, info
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _grow_kernel(lx, lp, lrs, rx, rp, rrs, match, prior, hw, tol, dlo, dhi, used, lf, rf, lgl, lgr, rgl, rgr,
                  tex_s, wid_s, max_cost):
     added = 0
