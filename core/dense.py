@@ -57,7 +57,7 @@ class HalfPeriodPhase:
     """Unfolded phase of one view.
 
     psi : (H, W) float32 in [0, pi], phase inside the half-period (0 at its first crossing), NaN outside.
-    segment : (H, W) int64, index of the crossing the pixel's half-period is tied to, -1 outside:
+    segment : (H, W) int32, index of the crossing the pixel's half-period is tied to, -1 outside:
         the crossing opening it (side 0 or +1) or the one closing it (side -1).
     weight : (H, W) float32 in (0, 1], confidence of psi (about 1 / its variance, relative).
     side : (H, W) int8: 0 a closed half-period (both crossings), +1 the open flank after the last
@@ -70,7 +70,22 @@ class HalfPeriodPhase:
     side: np.ndarray | None = None
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _asin01(s):
+    # arcsin on [0, 1] within 2.2e-8 rad (Abramowitz & Stegun 4.4.46), inlined and cheaper than libm; psi
+    # is stored in float32 (resolution 2.4e-7 rad at pi)
+    p = -0.0012624911
+    p = p * s + 0.0066700901
+    p = p * s - 0.0170881256
+    p = p * s + 0.0308918810
+    p = p * s - 0.0501743046
+    p = p * s + 0.0889789874
+    p = p * s - 0.2145988016
+    p = p * s + 1.5707963050
+    return HALF_PI - np.sqrt(1.0 - s) * p
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _pava(v, w, val, wt, cnt):
     # weighted isotonic (non-decreasing) regression, pool-adjacent-violators, in place;
     # val, wt, cnt : scratch at least v.size long (no allocation per half-period)
@@ -94,20 +109,24 @@ def _pava(v, w, val, wt, cnt):
             i += 1
 
 
-@numba.njit(cache=True)  # prange marks independent rows; serial: cheap, compiles 4x faster
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _phase_kernel(sine, mod, x, pol, rs, peak, gap_factor, min_w, min_mod, psi, seg, wgt, side):
-    # rows are independent: each thread keeps its own scratch, one allocation per row
+    # rows are independent; scratch allocated once per call
     h, w = sine.shape
-    for y in numba.prange(h):
+    nmax = 1
+    for y in range(h):
+        nmax = max(nmax, rs[y + 1] - rs[y])
+    gaps = np.empty(nmax, np.float64)
+    closed_b = np.empty(nmax, np.bool_)
+    s_b = np.empty(w + 1)
+    v_b = np.empty(w + 1)
+    wt_b = np.empty(w + 1)
+    rel_b = np.empty(w + 1, np.bool_)
+    pv_b = np.empty(w + 1)
+    pw_b = np.empty(w + 1)
+    pc_b = np.empty(w + 1, np.int64)
+    for y in range(h):
         a0, a1 = rs[y], rs[y + 1]
-        gaps = np.empty(max(a1 - a0, 1), np.float64)
-        s_b = np.empty(w + 1)
-        v_b = np.empty(w + 1)
-        wt_b = np.empty(w + 1)
-        rel_b = np.empty(w + 1, np.bool_)
-        pv_b = np.empty(w + 1)
-        pw_b = np.empty(w + 1)
-        pc_b = np.empty(w + 1, np.int64)
         if a1 - a0 < 2:
             continue
         ng = 0
@@ -115,7 +134,8 @@ def _phase_kernel(sine, mod, x, pol, rs, peak, gap_factor, min_w, min_mod, psi, 
             gaps[ng] = x[a + 1] - x[a]
             ng += 1
         med = np.median(gaps[:ng])
-        closed = np.zeros(a1 - a0, np.bool_)  # closed[k]: a half-period starts at crossing a0 + k
+        closed = closed_b[:a1 - a0]  # closed[k]: a half-period starts at crossing a0 + k
+        closed[:] = False
         for a in range(a0, a1 - 1):
             xa = x[a]
             xb = x[a + 1]
@@ -162,7 +182,7 @@ def _phase_kernel(sine, mod, x, pol, rs, peak, gap_factor, min_w, min_mod, psi, 
             wt = wt_b[:n]
             reliable = rel_b[:n]
             for i in range(n):
-                asn = np.arcsin(s[i])
+                asn = _asin01(s[i])
                 v[i] = asn if i < split or (i == split and p0 + i - xa < xb - p0 - i) else np.pi - asn
                 reliable[i] = s[i] < peak
                 wt[i] = max(1.0 - s[i] * s[i], min_w)
@@ -210,7 +230,7 @@ def _phase_kernel(sine, mod, x, pol, rs, peak, gap_factor, min_w, min_mod, psi, 
                     if sv >= peak or sv < last - 0.05:
                         break
                     last = max(last, sv)
-                    psi[y, q] = np.arcsin(last)
+                    psi[y, q] = _asin01(last)
                     seg[y, q] = a
                     wgt[y, q] = max(1.0 - last * last, min_w)
                     side[y, q] = 1
@@ -224,7 +244,7 @@ def _phase_kernel(sine, mod, x, pol, rs, peak, gap_factor, min_w, min_mod, psi, 
                     if sv >= peak or sv < last - 0.05:
                         break
                     last = max(last, sv)
-                    psi[y, q] = np.pi - np.arcsin(last)
+                    psi[y, q] = np.pi - _asin01(last)
                     seg[y, q] = a
                     wgt[y, q] = max(1.0 - last * last, min_w)
                     side[y, q] = -1
@@ -245,7 +265,7 @@ def half_period_phase(sine: np.ndarray, crossings: Crossings, options: DenseOpti
     if crossings.row_start.size != h + 1:
         raise ValueError(f"crossings hold {crossings.row_start.size - 1} rows, the sine map {h}")
     psi = np.full((h, w), np.nan, np.float32)
-    seg = np.full((h, w), -1, np.int64)
+    seg = np.full((h, w), -1, np.int32)
     wgt = np.zeros((h, w), np.float32)
     side = np.zeros((h, w), np.int8)
     mod = (np.full((h, w), np.inf, np.float32) if modulation is None else np.asarray(modulation, np.float32))
@@ -255,7 +275,7 @@ def half_period_phase(sine: np.ndarray, crossings: Crossings, options: DenseOpti
     return HalfPeriodPhase(psi=psi, segment=seg, weight=wgt, side=side)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")  # called per half-period
 def _collect(y, j, start, xb, rs_b, psi_b, seg_b, side_b, sx, sv):
     # samples (column, phase) of view b's half-period tied to crossing j: opening it (start) or
     # closing it (not start), anchors included, in increasing column order
@@ -300,20 +320,29 @@ def _collect(y, j, start, xb, rs_b, psi_b, seg_b, side_b, sx, sv):
     return k
 
 
-@numba.njit(cache=True)  # prange marks independent rows; serial: cheap, compiles 4x faster
-def _match_kernel(psi_a, seg_a, side_a, rs_a, xb_cross, rs_b, psi_b, seg_b, side_b, match, wgt_a, wgt_b,
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _match_kernel(psi_a, seg_a, side_a, rs_a, xa_cross, xb_cross, rs_b, psi_b, seg_b, side_b, match, wgt_a, wgt_b,
                   out_x, out_w):
-    # rows are independent (each thread has its own sample buffers); every output pixel is written
+    # rows are independent; every output pixel is written
     h, w = psi_a.shape
     wb = psi_b.shape[1]
-    for y in numba.prange(h):
-        sx = np.empty(4 * w + 8)
-        sv = np.empty(4 * w + 8)
+    sx = np.empty(4 * w + 8)
+    sv = np.empty(4 * w + 8)
+    for y in range(h):
         for x in range(w):
             out_x[y, x] = np.nan
             out_w[y, x] = 0.0
-        x = 0
-        while x < w:
+        a0, a1 = rs_a[y], rs_a[y + 1]
+        if a1 - a0 < 2:
+            continue  # no half-period on the row
+        # a row's phase lies between its first and last crossings, open flanks (at most 0.75 of the
+        # median gap) included: scan that span only
+        gmax = 0.0
+        for a in range(a0, a1 - 1):
+            gmax = max(gmax, xa_cross[a + 1] - xa_cross[a])
+        x = min(max(int(np.floor(xa_cross[a0] - gmax)) - 1, 0), w)
+        x_end = min(max(int(np.ceil(xa_cross[a1 - 1] + gmax)) + 2, 0), w)
+        while x < x_end:
             a = seg_a[y, x]
             if a < 0:
                 x += 1
@@ -334,10 +363,15 @@ def _match_kernel(psi_a, seg_a, side_a, rs_a, xb_cross, rs_b, psi_b, seg_b, side
                 k = _collect(y, j, sd > 0, xb_cross, rs_b, psi_b, seg_b, side_b, sx, sv)
             lo_v = sv[0] if k > 0 else 0.0
             hi_v = sv[k - 1] if k > 0 else 0.0
+            lo = 0
+            t_prev = -1.0
             while x < w and seg_a[y, x] == a and side_a[y, x] == sd:
                 t = psi_a[y, x]
                 if k >= 2 and lo_v - 1e-3 <= t <= hi_v + 1e-3:
-                    lo = 0
+                    # the phase rises along the half-period: the search goes on from the last sample
+                    if t < t_prev:
+                        lo = 0
+                    t_prev = t
                     while lo < k - 2 and sv[lo + 1] < t:
                         lo += 1
                     hi = lo + 1
@@ -353,7 +387,10 @@ def _match_kernel(psi_a, seg_a, side_a, rs_a, xb_cross, rs_b, psi_b, seg_b, side
                     wa_ = wgt_a[y, x]
                     wb_ = wgt_b[y, qb]
                     if wa_ > 0 and wb_ > 0 and np.isfinite(xm):
-                        out_w[y, x] = 1.0 / (1.0 / max(wa_, 1e-6) + 1.0 / max(wb_, 1e-6))
+                        # 1 / (1 / wa + 1 / wb), one division
+                        wa_ = max(wa_, 1e-6)
+                        wb_ = max(wb_, 1e-6)
+                        out_w[y, x] = wa_ * wb_ / (wa_ + wb_)
                 x += 1
     return out_x
 
@@ -372,109 +409,90 @@ def match_dense(phase_a: HalfPeriodPhase, crossings_a: Crossings, crossings_b: C
     out_w = np.empty((h, w), np.float32)
     side_a = phase_a.side if phase_a.side is not None else np.zeros(phase_a.psi.shape, np.int8)
     side_b = phase_b.side if phase_b.side is not None else np.zeros(phase_b.psi.shape, np.int8)
-    _match_kernel(phase_a.psi, phase_a.segment, side_a, crossings_a.row_start, crossings_b.x,
+    _match_kernel(phase_a.psi, phase_a.segment, side_a, crossings_a.row_start, crossings_a.x, crossings_b.x,
                   crossings_b.row_start, phase_b.psi, phase_b.segment, side_b, match_ab, phase_a.weight,
                   phase_b.weight, out_x, out_w)
     return out_x, out_w
 
 
-@numba.njit(cache=True, parallel=True)
-def _smooth_kernel(d, wt, todo, ry, rx, edge, order, out):
-    # weighted least squares of a local polynomial (order 1: plane, 2: quadric) in a window;
-    # the fitted value at the centre replaces the pixel.  Rows are independent (each thread keeps
-    # its own scratch); only the pixels in ``todo`` are refitted
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _refit_plane(d, wt, todo, ry, rx, edge, out):
+    # weighted least-squares plane in a window, edge-aware: a neighbour beyond the slope-tolerant
+    # threshold is another surface; the fitted centre value replaces the pixels in ``todo``.  The
+    # data are taken relative to the centre (better conditioned), the moments summed row by row
     h, w = d.shape
-    nb = 3 if order == 1 else 6
-    for y in numba.prange(h):
-        A = np.zeros((nb, nb))
-        rhs = np.zeros(nb)
-        phi = np.zeros(nb)
-        L = np.zeros((nb, nb))
-        inv = np.zeros(nb)
-        z = np.zeros(nb)
-        bsol = np.zeros(nb)
+    thr = np.empty(2 * rx + 1)
+    for i in range(2 * rx + 1):
+        thr[i] = edge * (1.0 + 0.5 * abs(i - rx))
+    for y in range(h):
         for x in range(w):
             c = d[y, x]
             if np.isnan(c) or not todo[y, x]:
                 continue
-            A[:, :] = 0.0
-            rhs[:] = 0.0
+            a00 = a01 = a02 = a11 = a12 = a22 = r0 = r1 = r2 = 0.0
             cnt = 0
+            xa, xb = max(0, x - rx), min(w, x + rx + 1)
+            t0 = xa - x + rx
             for yy in range(max(0, y - ry), min(h, y + ry + 1)):
                 dy = float(yy - y)
-                for xx in range(max(0, x - rx), min(w, x + rx + 1)):
-                    v = d[yy, xx]
-                    if np.isnan(v):
-                        continue
-                    dx = float(xx - x)
-                    # edge-aware: a neighbour beyond the slope-tolerant threshold is another surface
-                    if abs(v - c) > edge * (1.0 + 0.5 * abs(dx)):
-                        continue
-                    q = wt[yy, xx]
-                    if q <= 0:
-                        continue
-                    cnt += 1
-                    if nb == 3:  # the plane (the refit's case), written out
-                        qx, qy = q * dx, q * dy
-                        A[0, 0] += q
-                        A[0, 1] += qx
-                        A[0, 2] += qy
-                        A[1, 1] += qx * dx
-                        A[1, 2] += qx * dy
-                        A[2, 2] += qy * dy
-                        rhs[0] += q * v
-                        rhs[1] += qx * v
-                        rhs[2] += qy * v
-                        continue
-                    phi[0] = 1.0
-                    phi[1] = dx
-                    phi[2] = dy
-                    phi[3] = dx * dx
-                    phi[4] = dx * dy
-                    phi[5] = dy * dy
-                    for i in range(nb):
-                        qi = q * phi[i]
-                        rhs[i] += qi * v
-                        for j in range(i, nb):
-                            A[i, j] += qi * phi[j]
+                s0 = s1 = s2 = v0 = v1 = 0.0
+                drow = d[yy, xa:xb]
+                wrow = wt[yy, xa:xb]
+                for i in range(xb - xa):
+                    v = drow[i] - c
+                    q = wrow[i]
+                    use = (abs(v) <= thr[t0 + i]) & (q > 0)  # NaN fails the test
+                    # branch-free (near edges the test is unpredictable)
+                    q = q if use else 0.0
+                    v = v if use else 0.0
+                    dx = float(xa + i - x)
+                    qx = q * dx
+                    cnt += use
+                    s0 += q
+                    s1 += qx
+                    s2 += qx * dx
+                    v0 += q * v
+                    v1 += qx * v
+                a00 += s0
+                a01 += s1
+                a02 += dy * s0
+                a11 += s2
+                a12 += dy * s1
+                a22 += dy * dy * s0
+                r0 += v0
+                r1 += v1
+                r2 += dy * v0
             if cnt == 0:
                 continue
-            m = nb if cnt >= 3 * nb else (3 if cnt >= 9 else 1)
-            # Cholesky solve of the m x m normal equations (symmetric, upper triangle filled)
-            okc = True
-            for i in range(m):
-                for j in range(i + 1):
-                    sacc = A[j, i]
-                    for k in range(j):
-                        sacc -= L[i, k] * L[j, k]
-                    if i == j:
-                        if sacc <= 1e-9 * A[0, 0]:
-                            okc = False
-                            break
-                        L[i, i] = np.sqrt(sacc)
-                        inv[i] = 1.0 / L[i, i]
-                    else:
-                        L[i, j] = sacc * inv[j]
-                if not okc:
-                    break
-            if not okc:
-                out[y, x] = rhs[0] / A[0, 0]
+            out[y, x] = c + r0 / a00
+            if cnt < 9:  # too few for a plane: the weighted mean
                 continue
-            for i in range(m):
-                sacc = rhs[i]
-                for k in range(i):
-                    sacc -= L[i, k] * z[k]
-                z[i] = sacc * inv[i]
-            for i in range(m - 1, -1, -1):
-                sacc = z[i]
-                for k in range(i + 1, m):
-                    sacc -= L[k, i] * bsol[k]
-                bsol[i] = sacc * inv[i]
-            out[y, x] = bsol[0]
+            # Cholesky solve of the 3x3 normal equations; singular (a line of data): the mean
+            lim = 1e-9 * a00
+            l00 = np.sqrt(a00)
+            i0 = 1.0 / l00
+            l10 = a01 * i0
+            s = a11 - l10 * l10
+            if s <= lim:
+                continue
+            l11 = np.sqrt(s)
+            i1 = 1.0 / l11
+            l20 = a02 * i0
+            l21 = (a12 - l20 * l10) * i1
+            s = a22 - l20 * l20 - l21 * l21
+            if s <= lim:
+                continue
+            i2 = 1.0 / np.sqrt(s)
+            z0 = r0 * i0
+            z1 = (r1 - l10 * z0) * i1
+            z2 = (r2 - l20 * z0 - l21 * z1) * i2
+            b2 = z2 * i2
+            b1 = (z1 - l21 * b2) * i1
+            out[y, x] = c + (z0 - l10 * b1 - l20 * b2) * i0
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _finite_mean(d):
     acc = 0.0
     n = 0
@@ -485,7 +503,7 @@ def _finite_mean(d):
     return acc / max(n, 1)
 
 
-@numba.njit(cache=True)  # prange marks independent rows; serial: cheap, compiles 4x faster
+@numba.njit(cache=True, nogil=True, error_model="numpy")  # prange marks independent rows; serial: cheap, compiles 4x faster
 def _prep_kernel(d, wgt, edge, c0, jump, q, qv):
     # jump: the pixel or a 4-neighbour differs by more than edge (a depth edge); q: the weight of
     # the valid pixels off edges (0 elsewhere); qv: q times the disparity less c0
@@ -511,7 +529,7 @@ def _prep_kernel(d, wgt, edge, c0, jump, q, qv):
                 qv[y, x] = 0.0
 
 
-@numba.njit(cache=True)  # prange marks independent rows; serial: cheap, compiles 4x faster
+@numba.njit(cache=True, nogil=True, error_model="numpy")  # prange marks independent rows; serial: cheap, compiles 4x faster
 def _todo_kernel(d, out, near_jump, tol, todo):
     # pixels to refit edge-aware: near a depth edge, or where the fit drifted from the data
     h, w = d.shape
@@ -561,32 +579,15 @@ def smooth_disparity(disparity: np.ndarray, weight: np.ndarray, radius_px: tuple
     jump = np.empty(d.shape, np.bool_)
     q = np.empty(d.shape, np.float32)
     qv = np.empty(d.shape, np.float32)
-    _prep_kernel(d, np.asarray(weight, np.float32), float(edge_px), c0, jump, q, qv)
+    wt32 = np.asarray(weight, np.float32)
+    _prep_kernel(d, wt32, float(edge_px), c0, jump, q, qv)
     sx, sy = 1.0 / max(rx, 1), 1.0 / max(ry, 1)
-    ux = np.arange(-rx, rx + 1, dtype=np.float64) * sx
-    uy = np.arange(-ry, ry + 1, dtype=np.float64) * sy
     exps = _EXPS[:3] if order == 1 else _EXPS
     need = sorted({(ea[0] + eb[0], ea[1] + eb[1]) for ea in exps for eb in exps})
-    # separable correlations sharing their vertical passes: q and qv filtered along columns with
-    # uy^b once, then along rows with ux^a for each moment
-    col = {}
-    for src, powers in (("q", {ab[1] for ab in need}), ("qv", {e[1] for e in exps})):
-        img = q if src == "q" else qv
-        for b in powers:
-            col[src, b] = cv2.filter2D(img, cv2.CV_32F, (uy ** b).astype(np.float32)[:, None],
-                                       borderType=cv2.BORDER_CONSTANT)
-    Mom = np.empty((len(need),) + d.shape, np.float32)
-    for i, ab in enumerate(need):
-        cv2.filter2D(col["q", ab[1]], cv2.CV_32F, (ux ** ab[0]).astype(np.float32)[None, :], dst=Mom[i],
-                     borderType=cv2.BORDER_CONSTANT)
-    Rv = np.empty((len(exps),) + d.shape, np.float32)
-    for i, e in enumerate(exps):
-        cv2.filter2D(col["qv", e[1]], cv2.CV_32F, (ux ** e[0]).astype(np.float32)[None, :], dst=Rv[i],
-                     borderType=cv2.BORDER_CONSTANT)
     idx = np.array([[need.index((ea[0] + eb[0], ea[1] + eb[1])) for eb in exps] for ea in exps], np.int64)
     # the Cholesky pivots scale with the squared basis scale: the same singularity test as unscaled
     piv = np.array([(sx ** e[0] * sy ** e[1]) ** 2 for e in exps], np.float64) * 1e-6
-    _solve_kernel(Mom, idx, Rv, valid, piv, c0, out)
+    _fit_kernel(q, qv, valid, ry, rx, sx, sy, np.array(need, np.int64), np.array(exps, np.int64), idx, piv, c0, out)
     # where the window straddles a depth edge the fit drifts from the data: refit those pixels with
     # the edge-aware kernel, which drops neighbours of another surface
     near_jump = cv2.dilate(jump.astype(np.uint8), np.ones((2 * ry + 1, 2 * rx + 1), np.uint8)).astype(bool)
@@ -594,7 +595,7 @@ def smooth_disparity(disparity: np.ndarray, weight: np.ndarray, radius_px: tuple
     if todo.any():
         # a plane on a smaller window there: on a window cut by the edge a quadric extrapolates and
         # amplifies noise, and a surface edge calls for a shorter reach
-        _smooth_kernel(d, np.asarray(weight, np.float64), todo, ry // 2 + 1, rx // 2 + 1, float(edge_px), 1, out)
+        _refit_plane(d, wt32, todo, ry // 2 + 1, rx // 2 + 1, float(edge_px), out)
     return out
 
 
@@ -614,104 +615,250 @@ def _smooth_unweighted(d, valid, jump, weight, ry, rx, edge_px, order):
         out[full] = total[full]
     todo = valid & ~full
     if todo.any():
-        _smooth_kernel(d, weight, todo, ry, rx, float(edge_px), 1, out)
+        _refit_plane(d, weight, todo, ry, rx, float(edge_px), out)
     return out
 
 
-@numba.njit(cache=True)
-def _centre6(a00, a01, a02, a03, a04, a05, a11, a12, a13, a14, a15, a22, a23, a24, a25, a33, a34, a35,
-             a44, a45, a55, r0, r1, r2, r3, r4, r5, p0, p1, p2, p3, p4, p5):
-    # Cholesky solve of the 6x6 normal equations written out (a quarter faster than loops); returns
-    # the fitted centre value b0, NaN when a pivot is below its limit p_i (caller drops parameters)
-    s = a00
-    if s <= p0:
-        return np.nan
-    l00 = np.sqrt(s)
-    i0 = 1.0 / l00
-    l10 = (a01) * i0
-    s = a11 - l10 * l10
-    if s <= p1:
-        return np.nan
-    l11 = np.sqrt(s)
-    i1 = 1.0 / l11
-    l20 = (a02) * i0
-    l21 = (a12 - l20 * l10) * i1
-    s = a22 - l20 * l20 - l21 * l21
-    if s <= p2:
-        return np.nan
-    l22 = np.sqrt(s)
-    i2 = 1.0 / l22
-    l30 = (a03) * i0
-    l31 = (a13 - l30 * l10) * i1
-    l32 = (a23 - l30 * l20 - l31 * l21) * i2
-    s = a33 - l30 * l30 - l31 * l31 - l32 * l32
-    if s <= p3:
-        return np.nan
-    l33 = np.sqrt(s)
-    i3 = 1.0 / l33
-    l40 = (a04) * i0
-    l41 = (a14 - l40 * l10) * i1
-    l42 = (a24 - l40 * l20 - l41 * l21) * i2
-    l43 = (a34 - l40 * l30 - l41 * l31 - l42 * l32) * i3
-    s = a44 - l40 * l40 - l41 * l41 - l42 * l42 - l43 * l43
-    if s <= p4:
-        return np.nan
-    l44 = np.sqrt(s)
-    i4 = 1.0 / l44
-    l50 = (a05) * i0
-    l51 = (a15 - l50 * l10) * i1
-    l52 = (a25 - l50 * l20 - l51 * l21) * i2
-    l53 = (a35 - l50 * l30 - l51 * l31 - l52 * l32) * i3
-    l54 = (a45 - l50 * l40 - l51 * l41 - l52 * l42 - l53 * l43) * i4
-    s = a55 - l50 * l50 - l51 * l51 - l52 * l52 - l53 * l53 - l54 * l54
-    if s <= p5:
-        return np.nan
-    l55 = np.sqrt(s)
-    i5 = 1.0 / l55
-    z0 = (r0) * i0
-    z1 = (r1 - l10 * z0) * i1
-    z2 = (r2 - l20 * z0 - l21 * z1) * i2
-    z3 = (r3 - l30 * z0 - l31 * z1 - l32 * z2) * i3
-    z4 = (r4 - l40 * z0 - l41 * z1 - l42 * z2 - l43 * z3) * i4
-    z5 = (r5 - l50 * z0 - l51 * z1 - l52 * z2 - l53 * z3 - l54 * z4) * i5
-    b5 = (z5) * i5
-    b4 = (z4 - l54 * b5) * i4
-    b3 = (z3 - l43 * b4 - l53 * b5) * i3
-    b2 = (z2 - l32 * b3 - l42 * b4 - l52 * b5) * i2
-    b1 = (z1 - l21 * b2 - l31 * b3 - l41 * b4 - l51 * b5) * i1
-    b0 = (z0 - l10 * b1 - l20 * b2 - l30 * b3 - l40 * b4 - l50 * b5) * i0
-    return b0
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _row6(m, x0, x1, piv, b6):
+    # Cholesky solve of the 6x6 normal equations of each pixel of a row span, written out and
+    # branch-free so that LLVM vectorises the loop; m : (27, W) the 21 upper-triangle moments then
+    # the 6 right-hand sides.  b6 gets the fitted centre value b0, NaN when a pivot is at or below
+    # its limit (the caller then drops parameters)
+    # float32 throughout (m, piv, b6): twice the lanes, and shorter sqrt / division latencies
+    one = np.float32(1.0)
+    nan = np.float32(np.nan)
+    for x in range(x0, x1):
+        a00 = m[0, x]
+        a01 = m[1, x]
+        a02 = m[2, x]
+        a03 = m[3, x]
+        a04 = m[4, x]
+        a05 = m[5, x]
+        a11 = m[6, x]
+        a12 = m[7, x]
+        a13 = m[8, x]
+        a14 = m[9, x]
+        a15 = m[10, x]
+        a22 = m[11, x]
+        a23 = m[12, x]
+        a24 = m[13, x]
+        a25 = m[14, x]
+        a33 = m[15, x]
+        a34 = m[16, x]
+        a35 = m[17, x]
+        a44 = m[18, x]
+        a45 = m[19, x]
+        a55 = m[20, x]
+        r0 = m[21, x]
+        r1 = m[22, x]
+        r2 = m[23, x]
+        r3 = m[24, x]
+        r4 = m[25, x]
+        r5 = m[26, x]
+        p0 = piv[0] * a00
+        p1 = piv[1] * a00
+        p2 = piv[2] * a00
+        p3 = piv[3] * a00
+        p4 = piv[4] * a00
+        p5 = piv[5] * a00
+        s0 = a00
+        l00 = np.sqrt(s0)
+        i0 = one / l00
+        l10 = (a01) * i0
+        s1 = a11 - l10 * l10
+        l11 = np.sqrt(s1)
+        i1 = one / l11
+        l20 = (a02) * i0
+        l21 = (a12 - l20 * l10) * i1
+        s2 = a22 - l20 * l20 - l21 * l21
+        l22 = np.sqrt(s2)
+        i2 = one / l22
+        l30 = (a03) * i0
+        l31 = (a13 - l30 * l10) * i1
+        l32 = (a23 - l30 * l20 - l31 * l21) * i2
+        s3 = a33 - l30 * l30 - l31 * l31 - l32 * l32
+        l33 = np.sqrt(s3)
+        i3 = one / l33
+        l40 = (a04) * i0
+        l41 = (a14 - l40 * l10) * i1
+        l42 = (a24 - l40 * l20 - l41 * l21) * i2
+        l43 = (a34 - l40 * l30 - l41 * l31 - l42 * l32) * i3
+        s4 = a44 - l40 * l40 - l41 * l41 - l42 * l42 - l43 * l43
+        l44 = np.sqrt(s4)
+        i4 = one / l44
+        l50 = (a05) * i0
+        l51 = (a15 - l50 * l10) * i1
+        l52 = (a25 - l50 * l20 - l51 * l21) * i2
+        l53 = (a35 - l50 * l30 - l51 * l31 - l52 * l32) * i3
+        l54 = (a45 - l50 * l40 - l51 * l41 - l52 * l42 - l53 * l43) * i4
+        s5 = a55 - l50 * l50 - l51 * l51 - l52 * l52 - l53 * l53 - l54 * l54
+        l55 = np.sqrt(s5)
+        i5 = one / l55
+        z0 = (r0) * i0
+        z1 = (r1 - l10 * z0) * i1
+        z2 = (r2 - l20 * z0 - l21 * z1) * i2
+        z3 = (r3 - l30 * z0 - l31 * z1 - l32 * z2) * i3
+        z4 = (r4 - l40 * z0 - l41 * z1 - l42 * z2 - l43 * z3) * i4
+        z5 = (r5 - l50 * z0 - l51 * z1 - l52 * z2 - l53 * z3 - l54 * z4) * i5
+        b5 = (z5) * i5
+        b4 = (z4 - l54 * b5) * i4
+        b3 = (z3 - l43 * b4 - l53 * b5) * i3
+        b2 = (z2 - l32 * b3 - l42 * b4 - l52 * b5) * i2
+        b1 = (z1 - l21 * b2 - l31 * b3 - l41 * b4 - l51 * b5) * i1
+        b0 = (z0 - l10 * b1 - l20 * b2 - l30 * b3 - l40 * b4 - l50 * b5) * i0
+        ok = (s0 > p0) & (s1 > p1) & (s2 > p2) & (s3 > p3) & (s4 > p4) & (s5 > p5)
+        b6[x] = b0 if ok else nan
 
 
-@numba.njit(cache=True, parallel=True)
-def _solve_kernel(Mom, idx, R, valid, piv, c0, out):
-    # rows are independent: each thread solves its rows' pixels with its own scratch
-    nb = idx.shape[0]
-    h, w = valid.shape
-    for y in numba.prange(h):
-        L = np.zeros((nb, nb))
-        inv = np.zeros(nb)
-        z = np.zeros(nb)
-        bsol = np.zeros(nb)
-        for x in range(w):
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _fit_kernel(q, qv, valid, ry, rx, sx, sy, need, exps, idx, piv, c0, out):
+    # the weighted local-polynomial fit of every valid pixel, row by row: the window moments
+    # sum_w q u^a v^b (need) and sum_w q (d - c0) u^a v^b (exps) as separable correlations (along
+    # columns with v^b, then along rows with u^a, u = dx * sx, v = dy * sy), kept for one row only
+    # (in cache), then the normal equations solved; zero outside the image (constant border)
+    h, w = q.shape
+    nb = exps.shape[0]
+    nm = need.shape[0]
+    ncb = 0
+    for i in range(nm):
+        ncb = max(ncb, need[i, 1] + 1)
+    nvb = 0
+    for i in range(nb):
+        nvb = max(nvb, exps[i, 1] + 1)
+    ky = np.empty((ncb, 2 * ry + 1), np.float32)
+    for bb in range(ncb):
+        for t in range(2 * ry + 1):
+            ky[bb, t] = ((t - ry) * sy) ** bb
+    kx = np.empty((5, 2 * rx + 1), np.float32)
+    for aa in range(5):
+        for t in range(2 * rx + 1):
+            kx[aa, t] = ((t - rx) * sx) ** aa
+    pw = w + 2 * rx
+    # float32 sums (twice the lanes of float64): the data are centred and the coordinates scaled
+    colq = np.zeros((ncb, pw), np.float32)  # column sums, padded by rx zeros on both sides
+    colv = np.zeros((nvb, pw), np.float32)
+    zrow = np.zeros(w, np.float32)
+    # the row's moments and right-hand sides, laid out as _row6 takes them (the 21 upper-triangle
+    # entries, then the 6 right-hand sides): each distinct moment computed once into its first
+    # entry (home), the repeated entries copied
+    buf = np.empty((27, w), np.float32)
+    b6 = np.empty(w, np.float32)
+    piv32 = (piv * 100.0).astype(np.float32)  # float32 rounding: marginal pivots go to the float64 solve
+    home = np.arange(nm)
+    rrow = np.arange(nm, nm + nb)
+    pair = np.empty(21, np.int64)  # upper triangle of idx, row-major: the order _row6 takes
+    if nb == 6:
+        home[:] = -1
+        k = 0
+        for i in range(6):
+            for j in range(i, 6):
+                pair[k] = idx[i, j]
+                if home[idx[i, j]] < 0:
+                    home[idx[i, j]] = k
+                k += 1
+        rrow = np.arange(21, 27)
+    L = np.zeros((nb, nb))
+    inv = np.zeros(nb)
+    z = np.zeros(nb)
+    bsol = np.zeros(nb)
+    for y in range(h):
+        x0 = 0
+        while x0 < w and not valid[y, x0]:
+            x0 += 1
+        x1 = w
+        while x1 > x0 and not valid[y, x1 - 1]:
+            x1 -= 1
+        if x1 <= x0:
+            continue
+        # columns feeding the span [x0, x1): [c0x, c1x) of the image, padded index + rx
+        c0x, c1x = max(0, x0 - rx), min(w, x1 + rx)
+        for bb in range(ncb):
+            for x in range(x0, x1 + 2 * rx):
+                colq[bb, x] = 0.0
+        for bb in range(nvb):
+            for x in range(x0, x1 + 2 * rx):
+                colv[bb, x] = 0.0
+        # the taps pair up symmetrically (v^b is even or odd in dy): rows y + u and y - u once per u
+        n = c1x - c0x
+        qr = q[y, c0x:c1x]
+        vr = qv[y, c0x:c1x]
+        cr = colq[0, c0x + rx:c1x + rx]
+        for x in range(n):
+            cr[x] += qr[x]
+        cr = colv[0, c0x + rx:c1x + rx]
+        for x in range(n):
+            cr[x] += vr[x]
+        for u in range(1, ry + 1):
+            if y + u >= h and y - u < 0:
+                break
+            # slices indexed from 0 (no offsets): the loops vectorise; rows off the image are zero
+            qp = q[y + u, c0x:c1x] if y + u < h else zrow[c0x:c1x]
+            qm = q[y - u, c0x:c1x] if y - u >= 0 else zrow[c0x:c1x]
+            vp = qv[y + u, c0x:c1x] if y + u < h else zrow[c0x:c1x]
+            vm = qv[y - u, c0x:c1x] if y - u >= 0 else zrow[c0x:c1x]
+            for bb in range(ncb):
+                kk = ky[bb, ry + u]
+                cr = colq[bb, c0x + rx:c1x + rx]
+                if bb % 2 == 0:
+                    for x in range(n):
+                        cr[x] += kk * (qp[x] + qm[x])
+                else:
+                    for x in range(n):
+                        cr[x] += kk * (qp[x] - qm[x])
+            for bb in range(nvb):
+                kk = ky[bb, ry + u]
+                cr = colv[bb, c0x + rx:c1x + rx]
+                if bb % 2 == 0:
+                    for x in range(n):
+                        cr[x] += kk * (vp[x] + vm[x])
+                else:
+                    for x in range(n):
+                        cr[x] += kk * (vp[x] - vm[x])
+        for i in range(nm + nb):
+            if i < nm:
+                dst = buf[home[i]]
+                src = colq[need[i, 1]]
+                aa = need[i, 0]
+            else:
+                dst = buf[rrow[i - nm]]
+                src = colv[exps[i - nm, 1]]
+                aa = exps[i - nm, 0]
+            dst = dst[x0:x1]
+            m = x1 - x0
+            sc = src[x0 + rx:x1 + rx]
+            if aa == 0:
+                for x in range(m):
+                    dst[x] = sc[x]
+            else:
+                for x in range(m):
+                    dst[x] = 0.0
+            for u in range(1, rx + 1):
+                kk = kx[aa, rx + u]
+                sp = src[x0 + rx + u:x1 + rx + u]
+                sm = src[x0 + rx - u:x1 + rx - u]
+                if aa % 2 == 0:
+                    for x in range(m):
+                        dst[x] += kk * (sp[x] + sm[x])
+                else:
+                    for x in range(m):
+                        dst[x] += kk * (sp[x] - sm[x])
+        if nb == 6:
+            for i in range(21):
+                if home[pair[i]] != i:
+                    src = buf[home[pair[i]]]
+                    for x in range(x0, x1):
+                        buf[i, x] = src[x]
+            _row6(buf, x0, x1, piv32, b6)
+        for x in range(x0, x1):
             if not valid[y, x]:
                 continue
-            a00 = np.float64(Mom[idx[0, 0], y, x])
+            a00 = np.float64(buf[home[idx[0, 0]], x])
             if a00 <= 0:
                 continue
-            if nb == 6:
-                b0 = _centre6(a00, Mom[idx[0, 1], y, x], Mom[idx[0, 2], y, x], Mom[idx[0, 3], y, x],
-                              Mom[idx[0, 4], y, x], Mom[idx[0, 5], y, x], Mom[idx[1, 1], y, x],
-                              Mom[idx[1, 2], y, x], Mom[idx[1, 3], y, x], Mom[idx[1, 4], y, x],
-                              Mom[idx[1, 5], y, x], Mom[idx[2, 2], y, x], Mom[idx[2, 3], y, x],
-                              Mom[idx[2, 4], y, x], Mom[idx[2, 5], y, x], Mom[idx[3, 3], y, x],
-                              Mom[idx[3, 4], y, x], Mom[idx[3, 5], y, x], Mom[idx[4, 4], y, x],
-                              Mom[idx[4, 5], y, x], Mom[idx[5, 5], y, x], R[0, y, x], R[1, y, x], R[2, y, x],
-                              R[3, y, x], R[4, y, x], R[5, y, x], piv[0] * a00, piv[1] * a00, piv[2] * a00,
-                              piv[3] * a00, piv[4] * a00, piv[5] * a00)
-                if not np.isnan(b0):
-                    out[y, x] = b0 + c0
-                    continue
+            if nb == 6 and not np.isnan(b6[x]):
+                out[y, x] = b6[x] + c0
+                continue
             # fewer parameters where the window holds too little data for a quadric
             m = nb
             ok = False
@@ -719,9 +866,9 @@ def _solve_kernel(Mom, idx, R, valid, piv, c0, out):
                 ok = True
                 for i in range(m):
                     for j in range(i + 1):
-                        sacc = np.float64(Mom[idx[j, i], y, x])
-                        for k in range(j):
-                            sacc -= L[i, k] * L[j, k]
+                        sacc = np.float64(buf[home[idx[j, i]], x])
+                        for kq in range(j):
+                            sacc -= L[i, kq] * L[j, kq]
                         if i == j:
                             if sacc <= piv[i] * a00:
                                 ok = False
@@ -737,17 +884,17 @@ def _solve_kernel(Mom, idx, R, valid, piv, c0, out):
                     if m == 1:
                         break
             if not ok:
-                out[y, x] = R[0, y, x] / a00 + c0
+                out[y, x] = np.float64(buf[rrow[0], x]) / a00 + c0
                 continue
             for i in range(m):
-                sacc = np.float64(R[i, y, x])
-                for k in range(i):
-                    sacc -= L[i, k] * z[k]
+                sacc = np.float64(buf[rrow[i], x])
+                for kq in range(i):
+                    sacc -= L[i, kq] * z[kq]
                 z[i] = sacc * inv[i]
             for i in range(m - 1, -1, -1):
                 sacc = z[i]
-                for k in range(i + 1, m):
-                    sacc -= L[k, i] * bsol[k]
+                for kq in range(i + 1, m):
+                    sacc -= L[kq, i] * bsol[kq]
                 bsol[i] = sacc * inv[i]
             out[y, x] = bsol[0] + c0
     return out

@@ -64,14 +64,16 @@ class FringeMaps:
     white: np.ndarray
 
 
-@numba.njit(cache=True)
-def _maps_kernel(p, n, w, g_tab, s_tab, use_lut, diff, sine, mod):
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _maps_kernel(p, n, w, g_tab, s_tab, use_lut, diff, sine, mod, white):
+    # p, n, w contiguous, of any real dtype: raw uint8 / uint16 images need no float copy first
     h, wd = p.shape
     for y in range(h):
         for x in range(wd):
-            a = p[y, x]
-            b = n[y, x]
-            c = w[y, x]
+            a = np.float32(p[y, x])
+            b = np.float32(n[y, x])
+            c = np.float32(w[y, x])
+            white[y, x] = c
             d = a - b
             two = 2.0 * c - a - b
             diff[y, x] = d
@@ -102,20 +104,24 @@ def fringe_maps(pos: np.ndarray, neg: np.ndarray, white: np.ndarray,
     pos, neg, white : (H, W) or (H, W, 3) arrays of one dtype, grey levels.
     sine_lut : optional tables from :func:`sine_lut_from_response` (gamma linearisation).
     """
-    p, n, w = gray(pos), gray(neg), gray(white)
+    # single-channel images go to the kernel as they are (it converts each pixel as gray() would);
+    # a strided view is copied first: the kernel is several times slower on one
+    p, n, w = (np.ascontiguousarray(a) if a.ndim == 2 and a.dtype.kind in "uif" else gray(a)
+               for a in map(np.asarray, (pos, neg, white)))
     if not (p.shape == n.shape == w.shape):
         raise ValueError(f"pos, neg and white differ in shape: {p.shape} {n.shape} {w.shape}")
     diff = np.empty(p.shape, np.float32)
     sine = np.empty(p.shape, np.float32)
     mod = np.empty(p.shape, np.float32)
+    wf = np.empty(p.shape, np.float32)
     if sine_lut is not None:
         grid = np.linspace(0.0, 1.0, 8193)
         g_tab, s_tab = grid, np.interp(grid, np.asarray(sine_lut[0], np.float64), np.asarray(sine_lut[1], np.float64))
     else:
         g_tab, s_tab = np.zeros(2), np.zeros(2)
     _maps_kernel(p, n, w, np.asarray(g_tab, np.float64), np.asarray(s_tab, np.float64), sine_lut is not None,
-                 diff, sine, mod)
-    return FringeMaps(diff=diff, sine=sine, modulation=mod, white=w)
+                 diff, sine, mod, wf)
+    return FringeMaps(diff=diff, sine=sine, modulation=mod, white=wf)
 
 
 @dataclass(frozen=True, eq=False)
@@ -141,7 +147,7 @@ class Crossings:
         return np.repeat(np.arange(self.row_start.size - 1), np.diff(self.row_start))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _crossings_kernel(diff, sine, modulation, mask, min_mod, min_slope_frac):
     h, w = diff.shape
     cap = h * w // 2 + 1
@@ -153,7 +159,16 @@ def _crossings_kernel(diff, sine, modulation, mask, min_mod, min_slope_frac):
     for y in range(h):
         row_start[y] = n
         last = -10.0
-        for x in range(1, w - 2):
+        # only the row's masked span is searched (the mask is read a byte at a time, the signal not at all)
+        lo = 0
+        while lo < w and not mask[y, lo]:
+            lo += 1
+        if lo == w:
+            continue
+        hi = w - 1
+        while not mask[y, hi]:
+            hi -= 1
+        for x in range(max(1, lo), min(w - 2, hi)):
             a = diff[y, x]
             b = diff[y, x + 1]
             if (a < 0.0) == (b < 0.0):

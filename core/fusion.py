@@ -8,54 +8,99 @@ import numpy as np
 from .records import DenseMaps, PointCloud
 
 
-@numba.njit(cache=True)  # prange marks independent rows; serial: cheap, compiles 4x faster
-def _push_kernel(d, hi, lo):
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _range_kernel(d):
+    # (min, max, count) of the valid values
+    lo, hi, n = np.inf, -np.inf, 0
+    for v in d.ravel():
+        if np.isfinite(v):
+            lo = min(lo, v)
+            hi = max(hi, v)
+            n += 1
+    return lo, hi, n
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _push_kernel(d, d0, step, hi, lo, vf):
+    # the disparity quantised to uint16 (d0 + k * step, k in [1, 65534]) with invalid pixels pushed
+    # to either end (hi: 65535, lo: 0); vf: 1 where valid
     h, w = d.shape
-    for y in numba.prange(h):
+    inv = 1.0 / step
+    for y in range(h):
         for x in range(w):
             v = d[y, x]
             if np.isfinite(v):
-                hi[y, x] = np.float32(v)
-                lo[y, x] = np.float32(v)
+                k = np.uint16(min(max(np.rint((v - d0) * inv) + 1.0, 1.0), 65534.0))
+                hi[y, x] = k
+                lo[y, x] = k
+                vf[y, x] = 1.0
             else:
-                hi[y, x] = 1e6
-                lo[y, x] = -1e6
+                hi[y, x] = 65535
+                lo[y, x] = 0
+                vf[y, x] = 0.0
 
 
-@numba.njit(cache=True)  # prange marks independent rows; serial: cheap, compiles 4x faster
-def _median_jump_kernel(d, mh, ml, count, median_px, edge_px, core):
-    # drops (NaN, in d) the pixels far from their valid neighbours' median or nearly alone, then
-    # marks in core the kept pixels with no jump above edge_px to a kept left or upper neighbour
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _median_jump_kernel(d, mh, ml, d0, step, count, median_px, edge_px, core):
+    # drops (NaN, in d) the pixels far from their valid neighbours' median or nearly alone, and
+    # marks in core the kept pixels with no jump above edge_px to a kept left or upper neighbour;
+    # one raster pass: those neighbours are final when the pixel is reached.  Returns the kept count
     h, w = d.shape
-    for y in numba.prange(h):
+    n = 0
+    for y in range(h):
         for x in range(w):
             v = d[y, x]
+            core[y, x] = 0
             if not np.isfinite(v):
                 continue
-            f = np.float32(v)
             c = count[y, x]
             if c >= 13:
-                med = np.float32(0.5) * (mh[y, x] + ml[y, x])
-                if abs(f - med) > median_px:
+                med = d0 + step * (0.5 * (np.float64(mh[y, x]) + np.float64(ml[y, x])) - 1.0)
+                if abs(v - med) > median_px:
                     d[y, x] = np.nan
+                    continue
             elif c < 5:
                 d[y, x] = np.nan
-    for y in numba.prange(h):  # after the first loop: reads the neighbours it dropped
+                continue
+            n += 1
+            if x > 0 and np.isfinite(d[y, x - 1]) and not (abs(v - d[y, x - 1]) <= edge_px):
+                continue
+            if y > 0 and np.isfinite(d[y - 1, x]) and not (abs(v - d[y - 1, x]) <= edge_px):
+                continue
+            core[y, x] = 1
+    return n
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _areas(lab, n):
+    area = np.zeros(n, np.int64)
+    for v in lab.ravel():
+        area[v] += 1
+    return area
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _keep_kernel(d, lab, keep, continuity_px):
+    # a valid pixel stays when it belongs to a kept part, or (a pixel on a jump) touches one: a 3x3
+    # neighbour in a kept part (holding its disparity within continuity_px unless that is < 0)
+    h, w = d.shape
+    for y in range(h):
         for x in range(w):
             v = d[y, x]
-            if not np.isfinite(v):
-                core[y, x] = 0
+            if keep[lab[y, x]] or not np.isfinite(v):
                 continue
-            j = False
-            if x > 0 and np.isfinite(d[y, x - 1]) and not (abs(v - d[y, x - 1]) <= edge_px):
-                j = True
-            if y > 0 and np.isfinite(d[y - 1, x]) and not (abs(v - d[y - 1, x]) <= edge_px):
-                j = True
-            core[y, x] = 0 if j else 1
+            ok = False
+            for yy in range(max(0, y - 1), min(h, y + 2)):
+                for xx in range(max(0, x - 1), min(w, x + 2)):
+                    if keep[lab[yy, xx]] and (continuity_px < 0 or abs(d[yy, xx] - v) <= continuity_px):
+                        ok = True
+            if not ok:
+                d[y, x] = np.nan
 
 
 def remove_outliers(disparity: np.ndarray, median_px: float = 1.0, edge_px: float = 1.5,
-                    min_component_frac: float = 0.01, min_component_px: int = 50) -> np.ndarray:
+                    min_component_frac: float = 0.01, min_component_px: int = 50,
+                    attach_px: float | None = None) -> np.ndarray:
     """Clean a disparity map; returns a copy with outliers set to NaN.
 
     disparity : (H, W) float px, NaN where invalid.
@@ -63,36 +108,39 @@ def remove_outliers(disparity: np.ndarray, median_px: float = 1.0, edge_px: floa
     edge_px : neighbours whose disparity differs more than this are not connected; parts smaller than
         ``min_component_frac`` of the valid pixels (and than ``min_component_px``) are dropped, which
         removes islands left by a fringe matched to the wrong partner.
+    attach_px : a pixel on a jump stays with a kept part it touches (3x3); with a value, only when
+        that part's neighbour holds its disparity within attach_px (else the first column of a
+        dropped island next to the kept surface stays too).  None: any kept neighbour.
     """
     d = np.array(disparity, np.float64)
-    valid = np.isfinite(d)
-    if not valid.any():
+    d_min, d_max, n_valid = _range_kernel(d)
+    if n_valid == 0:
         return d
-    # median of valid neighbours: median-filter with invalid pixels pushed far away on alternate sides
-    hi = np.empty(d.shape, np.float32)
-    lo = np.empty(d.shape, np.float32)
-    _push_kernel(d, hi, lo)
+    # median of valid neighbours: median-filter with invalid pixels pushed far away on alternate
+    # sides; on uint16 (3x faster than float32), steps of 1/64 px or finer (well below median_px)
+    step = max(1.0 / 64, (d_max - d_min) / 65000.0)
+    hi = np.empty(d.shape, np.uint16)
+    lo = np.empty(d.shape, np.uint16)
+    vf = np.empty(d.shape, np.float32)
+    _push_kernel(d, d_min, step, hi, lo, vf)
     mh, ml = cv2.medianBlur(hi, 5), cv2.medianBlur(lo, 5)
-    count = cv2.boxFilter(valid.astype(np.float32), -1, (5, 5), normalize=False, borderType=cv2.BORDER_CONSTANT)
+    count = cv2.boxFilter(vf, -1, (5, 5), normalize=False, borderType=cv2.BORDER_CONSTANT)
     # with most of the 5x5 valid both medians are the median of the valid values; at a border (fewer
     # valid) the pixel is only judged against the nearer of the two, and dropped when nearly alone;
     # then the grid is broken where the disparity jumps (core: valid pixels off jumps)
     core = np.empty(d.shape, np.uint8)
-    _median_jump_kernel(d, mh, ml, count, float(median_px), float(edge_px), core)
-    valid = np.isfinite(d)
-    n, lab, stats, _ = cv2.connectedComponentsWithStats(core, connectivity=4)
+    n_valid = _median_jump_kernel(d, mh, ml, d_min, step, count, float(median_px), float(edge_px), core)
+    # labels only (the statistics would cost 3x the labelling), areas counted here
+    n, lab = cv2.connectedComponents(core, connectivity=4, ltype=cv2.CV_32S)
     if n > 1:
-        min_area = max(min_component_px, min_component_frac * valid.sum())
-        keep = np.zeros(n, bool)
-        keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= min_area
-        good = keep[lab]
-        # pixels on a jump belong to the part they touch
-        good = cv2.dilate(good.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool) & valid
-        d[~good] = np.nan
+        min_area = max(min_component_px, min_component_frac * n_valid)
+        keep = _areas(lab, n) >= min_area
+        keep[0] = False
+        _keep_kernel(d, lab, keep, -1.0 if attach_px is None else float(attach_px))
     return d
 
 
-@numba.njit(cache=True)  # prange marks independent rows; serial: cheap, compiles 4x faster
+@numba.njit(cache=True, nogil=True, error_model="numpy")  # prange marks independent rows; serial: cheap, compiles 4x faster
 def _lr_kernel(d_a, d_b, sign, tol, ok):
     h, w = d_a.shape
     for y in numba.prange(h):
@@ -125,7 +173,7 @@ def left_right_consistent(disp_left: np.ndarray, disp_right: np.ndarray, tol_px:
     return ok_l, ok_r
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _row_counts(valid):
     h, w = valid.shape
     start = np.zeros(h + 1, np.int64)
@@ -137,7 +185,7 @@ def _row_counts(valid):
     return start
 
 
-@numba.njit(cache=True)  # prange marks independent rows; serial: cheap, compiles 4x faster
+@numba.njit(cache=True, nogil=True, error_model="numpy")  # prange marks independent rows; serial: cheap, compiles 4x faster
 def _fuse_kernel(valid, xyz_l, tex_l, disp_l, xyz_r, use_right, start, pts, cols, src):
     h, w = valid.shape
     for y in numba.prange(h):

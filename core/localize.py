@@ -5,6 +5,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import cv2
+import numba
 import numpy as np
 
 
@@ -41,13 +42,58 @@ def modulation_mask(modulation: np.ndarray, min_modulation: float = 4.0, rel_thr
     mask = (m > thr).astype(np.uint8)
     k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
     mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, k)
-    n, lab, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
-    keep = np.zeros(n, bool)
-    keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= min_area_frac * m.size
-    mask = keep[lab].astype(np.uint8)
-    if mask.shape != full.shape:
-        mask = cv2.resize(mask, (full.shape[1], full.shape[0]), interpolation=cv2.INTER_NEAREST)
-    return mask.astype(bool) & (full > thr * 0.5)
+    n, lab = cv2.connectedComponents(mask, connectivity=8)  # areas counted below: 6x cheaper than WithStats
+    # back to full resolution as cv2.resize(INTER_NEAREST) picks pixels, in the same pass as the cut
+    h, w = full.shape
+    yi = np.minimum(np.floor(np.arange(h) * (1.0 / (h / m.shape[0]))).astype(np.int64), m.shape[0] - 1)
+    xi = np.minimum(np.floor(np.arange(w) * (1.0 / (w / m.shape[1]))).astype(np.int64), m.shape[1] - 1)
+    out = np.empty(full.shape, np.bool_)
+    _big_parts_upsampled(lab, n, float(min_area_frac * m.size), full, np.float32(thr * 0.5), yi, xi, out)
+    return out
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _big_parts_upsampled(lab, n, min_area, full, thr, yi, xi, out):
+    # out = (part of lab at least min_area large, picked at (yi, xi)) & (full > thr)
+    area = np.zeros(n, np.int64)
+    for y in range(lab.shape[0]):
+        # counted in runs: one counter increment per run, not a dependent one per pixel
+        cur = lab[y, 0]
+        run = 0
+        for x in range(lab.shape[1]):
+            v = lab[y, x]
+            if v == cur:
+                run += 1
+            else:
+                area[cur] += run
+                cur = v
+                run = 1
+        area[cur] += run
+    keep = np.empty(n, np.bool_)
+    for i in range(n):
+        keep[i] = i > 0 and area[i] >= min_area
+    w = out.shape[1]
+    ks = np.empty(lab.shape[1], np.bool_)
+    kept = np.empty(w, np.bool_)  # the kept-part flags of the source row, at full width
+    prev = -1
+    for y in range(out.shape[0]):
+        if yi[y] != prev:
+            prev = yi[y]
+            for i in range(lab.shape[1]):
+                ks[i] = keep[lab[prev, i]]
+            for x in range(w):
+                kept[x] = ks[xi[x]]
+        for x in range(w):
+            out[y, x] = kept[x] & (full[y, x] > thr)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _to_uint8(img, top, out):
+    # np.clip(img / top * 255, 0, 255).astype(np.uint8) in float32, as numpy computes it, in one pass
+    for y in range(img.shape[0]):
+        for x in range(img.shape[1]):
+            v = np.float32(img[y, x]) / top * np.float32(255.0)
+            out[y, x] = np.uint8(min(max(v, np.float32(0.0)), np.float32(255.0)))
 
 
 @lru_cache(maxsize=1)
@@ -69,7 +115,11 @@ def detect_face(white: np.ndarray, work_width_px: int = 240, min_weight: float =
     if cascade is None:
         return None
     img = np.asarray(white)
-    if img.dtype != np.uint8:
+    if img.dtype == np.float32 and img.ndim == 2:
+        u8 = np.empty(img.shape, np.uint8)
+        _to_uint8(img, np.float32(max(float(img.max()), 1e-6)), u8)
+        img = u8
+    elif img.dtype != np.uint8:
         img = np.clip(img / max(float(img.max()), 1e-6) * 255.0, 0, 255).astype(np.uint8)
     s = min(1.0, work_width_px / img.shape[1])
     small = cv2.resize(img, None, fx=s, fy=s, interpolation=cv2.INTER_AREA) if s < 1 else img
@@ -95,23 +145,76 @@ def region_of_interest(white: np.ndarray, modulation: np.ndarray, use_face: bool
     head_scale : (width, height) factors growing the detector's face box to the whole head.
     rows : optional (y0, y1): keep only these rows (the other view's head rows, on a rectified pair).
     """
-    lit = modulation_mask(modulation, min_modulation=min_modulation)
-    if rows is not None:
-        lit[:max(0, rows[0])] = False
-        lit[max(0, rows[1]):] = False
+    lit = keep_rows(modulation_mask(modulation, min_modulation=min_modulation), rows)
+    face = detect_face(white) if use_face and lit.any() else None
+    return region_from(lit, face, head_scale)
+
+
+def finite_box(values: np.ndarray) -> tuple[int, int, int, int]:
+    """(x0, y0, x1, y1) bounding box of the finite entries of a 2-D array, end-exclusive; (0, 0, 0, 0) when none."""
+    return tuple(int(v) for v in _finite_box_kernel(np.asarray(values)))
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _finite_box_kernel(a):
+    # each row is scanned from both ends up to its first finite value only
+    h, w = a.shape
+    x0, y0, x1, y1 = w, h, 0, 0
+    for y in range(h):
+        lo = 0
+        while lo < w and not np.isfinite(a[y, lo]):
+            lo += 1
+        if lo == w:
+            continue
+        hi = w - 1
+        while not np.isfinite(a[y, hi]):
+            hi -= 1
+        x0, x1 = min(x0, lo), max(x1, hi + 1)
+        y0, y1 = min(y0, y), y + 1
+    if y1 == 0:
+        return 0, 0, 0, 0
+    return x0, y0, x1, y1
+
+
+def mask_box(mask: np.ndarray) -> tuple[int, int, int, int]:
+    """(x0, y0, x1, y1) bounding box of a bool mask, end-exclusive; (0, 0, 0, 0) when empty."""
+    rows = np.flatnonzero(mask.any(axis=1))
+    if rows.size == 0:
+        return 0, 0, 0, 0
+    cols = np.flatnonzero(mask[rows[0]:rows[-1] + 1].any(axis=0))
+    return int(cols[0]), int(rows[0]), int(cols[-1]) + 1, int(rows[-1]) + 1
+
+
+def keep_rows(mask: np.ndarray, rows: tuple[int, int] | None) -> np.ndarray:
+    """The mask with everything outside rows (y0, y1) cleared (a copy); the mask itself when rows is None."""
+    if rows is None:
+        return mask
+    out = mask.copy()
+    out[:max(0, rows[0])] = False
+    out[max(0, rows[1]):] = False
+    return out
+
+
+def region_from(lit: np.ndarray, face: tuple[int, int, int, int] | None = None,
+                head_scale: tuple[float, float] = (2.2, 2.6)) -> Region:
+    """The region of a modulation mask (see :func:`modulation_mask`), cut to the head around a face box.
+
+    lit : (H, W) bool.  face : (x0, y0, x1, y1) from :func:`detect_face`, or None.  The head box
+    (the face box grown by ``head_scale``) is used when the lit region fills enough of it.
+    """
     method = "modulation"
-    if use_face and lit.any():
-        face = detect_face(white)
-        if face is not None:
-            x0, y0, x1, y1 = face
-            cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
-            hw, hh = 0.5 * (x1 - x0) * head_scale[0], 0.5 * (y1 - y0) * head_scale[1]
-            box = np.zeros_like(lit)
-            box[max(0, int(cy - hh)):max(0, int(cy + hh)), max(0, int(cx - hw)):max(0, int(cx + hw))] = True
-            if (lit & box).sum() > 0.3 * box.sum() * 0.5:
-                lit = lit & box
-                method = "face"
-    if not lit.any():
-        return Region(mask=lit, box=(0, 0, 0, 0), method="empty")
-    ys, xs = np.nonzero(lit.any(axis=1))[0], np.nonzero(lit.any(axis=0))[0]
-    return Region(mask=lit, box=(int(xs[0]), int(ys[0]), int(xs[-1]) + 1, int(ys[-1]) + 1), method=method)
+    if face is not None and lit.any():
+        x0, y0, x1, y1 = face
+        cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
+        hw, hh = 0.5 * (x1 - x0) * head_scale[0], 0.5 * (y1 - y0) * head_scale[1]
+        head = (slice(max(0, int(cy - hh)), max(0, int(cy + hh))), slice(max(0, int(cx - hw)), max(0, int(cx + hw))))
+        inside = lit[head]  # its size is the head box's area within the image
+        if np.count_nonzero(inside) > 0.3 * inside.size * 0.5:
+            cut = np.zeros_like(lit)
+            cut[head] = inside
+            lit = cut
+            method = "face"
+    box = mask_box(lit)
+    if box[2] == 0:
+        return Region(mask=lit, box=box, method="empty")
+    return Region(mask=lit, box=box, method=method)

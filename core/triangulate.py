@@ -35,37 +35,31 @@ def triangulate_rays(o1: np.ndarray, d1: np.ndarray, o2: np.ndarray, d2: np.ndar
     return pts, gap
 
 
-@numba.njit(cache=True)  # prange marks independent rows; serial: cheap, compiles 4x faster
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _disparity_points_kernel(disp, y0, x0, right, f, B, cxl, cxr, cy, R, max_d, xyz, valid, disp_full):
-    h, w = valid.shape
+    # the outputs come filled with NaN / False: only the crop's valid pixels are written
     ch, cw = disp.shape
-    for y in numba.prange(h):
-        for x in range(w):
-            xyz[y, x, 0] = np.nan
-            xyz[y, x, 1] = np.nan
-            xyz[y, x, 2] = np.nan
-            valid[y, x] = False
-            disp_full[y, x] = np.nan
-        yc = y - y0
-        if yc < 0 or yc >= ch:
-            continue
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = (R[0, 0], R[0, 1], R[0, 2], R[1, 0], R[1, 1], R[1, 2],
+                                                   R[2, 0], R[2, 1], R[2, 2])
+    for yc in range(ch):
+        y = yc + y0
+        yy = y - cy
         for xc in range(cw):
-            dv = disp[yc, xc]
-            if not np.isfinite(dv):
-                continue
             x = xc + x0
-            xl = (x + dv if right else float(x)) - cxl
-            xr = (float(x) if right else x - dv) - cxr
-            d = xl - xr
-            # positive rectified disparity, and not nearer than the near limit (f B / d beyond it)
+            dv = disp[yc, xc]
+            # the rectified disparity (x_left - cx_left) - (x_right - cx_right), on either grid
+            d = dv + (cxr - cxl)
+            # positive, and not nearer than the near limit (f B / d beyond it); a NaN fails both
             if not (d > 0) or not (d < max_d):
                 continue
-            z = f * B / d
-            s = z / f
-            a = xl * s
-            b = (y - cy) * s
-            for k in range(3):  # world = R1^T (a, b, z)
-                xyz[y, x, k] = R[0, k] * a + R[1, k] * b + R[2, k] * z
+            s = B / d  # = z / f
+            a = ((x + dv if right else float(x)) - cxl) * s
+            b = yy * s
+            z = f * s
+            # world = R1^T (a, b, z)
+            xyz[y, x, 0] = r00 * a + r10 * b + r20 * z
+            xyz[y, x, 1] = r01 * a + r11 * b + r21 * z
+            xyz[y, x, 2] = r02 * a + r12 * b + r22 * z
             valid[y, x] = True
             disp_full[y, x] = dv
 
@@ -91,9 +85,10 @@ def disparity_map_points(rect, disparity: np.ndarray, origin: tuple[int, int], c
     if d.ndim != 2 or y0 < 0 or x0 < 0 or y0 + d.shape[0] > H or x0 + d.shape[1] > W:
         raise ValueError(f"disparity crop {d.shape} at origin {origin} does not fit the {W}x{H} rectified grid")
     f, B = rect.focal_px, rect.baseline_mm
-    xyz = np.empty((H, W, 3), np.float32)
-    valid = np.empty((H, W), np.bool_)
-    full = np.empty((H, W), np.float64)
+    # numpy's fills run at memory speed: faster than writing NaN pixel by pixel in the kernel
+    xyz = np.full((H, W, 3), np.nan, np.float32)
+    valid = np.zeros((H, W), np.bool_)
+    full = np.full((H, W), np.nan)
     _disparity_points_kernel(d, y0, x0, camera == "right", f, B, rect.cx_left, rect.cx_right, rect.cy,
                              np.ascontiguousarray(rect.R1, np.float64), f * B / near_mm, xyz, valid, full)
     return xyz, valid, full
