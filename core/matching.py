@@ -805,6 +805,46 @@ def _order_costs_kernel(wl_img, wr_img, lx, rx, a, b, y, rrs, ra, nreg, lo_d, hi
     return costs
 
 
+@numba.njit(cache=True, nogil=True)
+def _find(parent, a):
+    while parent[a] != a:
+        parent[a] = parent[parent[a]]  # path halving
+        a = parent[a]
+    return a
+
+
+@numba.njit(cache=True, nogil=True)
+def _regions_kernel(match, rows, labels, disp, hw, max_jump, order):
+    # union-find over the two kinds of links of match_regions, then regions numbered 0..R-1 in the
+    # order of their smallest member
+    n = match.size
+    parent = np.arange(n)
+    for a in range(n - 1):  # row neighbours matched to neighbouring right crossings
+        if rows[a] == rows[a + 1] and match[a] >= 0 and match[a + 1] == match[a] + 1:
+            ra, rb = _find(parent, a), _find(parent, a + 1)
+            if ra != rb:
+                parent[max(ra, rb)] = min(ra, rb)
+    for k in range(n - 1):  # neighbours along a fringe curve without a jump
+        s0, s1 = order[k], order[k + 1]
+        if (labels[s0] == labels[s1] and rows[s1] - rows[s0] <= 2 and match[s0] >= 0 and match[s1] >= 0
+                and abs(disp[s0] - disp[s1]) < max_jump * hw[s0]):
+            ra, rb = _find(parent, s0), _find(parent, s1)
+            if ra != rb:
+                parent[max(ra, rb)] = min(ra, rb)
+    out = np.full(n, -1, np.int64)
+    ids = np.full(n, -1, np.int64)
+    r = 0
+    for a in range(n):
+        if match[a] < 0:
+            continue
+        root = _find(parent, a)
+        if ids[root] < 0:
+            ids[root] = r
+            r += 1
+        out[a] = ids[root]
+    return out
+
+
 def match_regions(left: Crossings, right: Crossings, match: np.ndarray, labels: np.ndarray,
                   widths: np.ndarray | None = None, max_jump_widths: float = 0.5,
                   curve_order: np.ndarray | None = None) -> np.ndarray:
@@ -815,32 +855,16 @@ def match_regions(left: Crossings, right: Crossings, match: np.ndarray, labels: 
     disparities differ by less than ``max_jump_widths`` local half-periods.
     curve_order : optional ``np.lexsort((left.rows, labels))`` when the caller has it already.
     """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
     n = len(left)
     ok = match >= 0
-    out = np.full(n, -1, np.int64)
     if not ok.any():
-        return out
+        return np.full(n, -1, np.int64)
     rows = left.rows
     hw = np.maximum(local_widths(left) if widths is None else np.asarray(widths, np.float64), 1.0)
     disp = np.where(ok, left.x - right.x[np.maximum(match, 0)], np.nan)
-    a = np.flatnonzero((rows[:-1] == rows[1:]) & ok[:-1] & ok[1:] & (match[1:] == match[:-1] + 1))
-    e1 = (a, a + 1)
     order = np.lexsort((rows, labels)) if curve_order is None else curve_order
-    s0, s1 = order[:-1], order[1:]
-    with np.errstate(invalid="ignore"):
-        v = ((labels[s0] == labels[s1]) & (rows[s1] - rows[s0] <= 2) & ok[s0] & ok[s1]
-             & (np.abs(disp[s0] - disp[s1]) < max_jump_widths * hw[s0]))
-    src = np.concatenate([e1[0], s0[v]])
-    dst = np.concatenate([e1[1], s1[v]])
-    g = coo_matrix((np.ones(src.size, np.int8), (src, dst)), shape=(n, n))
-    _, lab = connected_components(g, directed=False)
-    out[ok] = lab[ok]
-    # renumber the matched regions 0..R-1
-    _, out[ok] = np.unique(out[ok], return_inverse=True)
-    return out
+    return _regions_kernel(np.asarray(match, np.int64), rows, np.asarray(labels, np.int64), disp, hw,
+                           float(max_jump_widths), np.asarray(order, np.int64))
 
 
 def correct_fringe_order(left: Crossings, right: Crossings, match: np.ndarray, white_left: np.ndarray,
