@@ -111,7 +111,10 @@ def run(args: argparse.Namespace) -> None:
         raise SystemExit(f"bench spatial: unknown case(s) {', '.join(unknown)}; "
                          f"choose from {', '.join(c[0] for c in CASES)}")
     cases = [c for c in CASES if not wanted or c[0] in wanted]
-    print(f"spatial reconstruction, {size[0]}x{size[1]}, {frames} frame(s) per case, seed {args.seed}; "
+    from fringescan.reconstruction import ReconstructionOptions
+
+    print(f"spatial reconstruction, {size[0]}x{size[1]}, {frames} frame(s) per case, seed {args.seed}, "
+          f"{ReconstructionOptions().threads} threads (left and right views side by side); "
           f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (wall times are inflated by it)")
     with tempfile.TemporaryDirectory(prefix="fringescan-bench-") as tmp:
         for name, scene, kw in cases:
