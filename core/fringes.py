@@ -82,16 +82,12 @@ def _maps_kernel(p, n, w, g_tab, s_tab, use_lut, diff, sine, mod, white):
                 sine[y, x] = 0.0
                 continue
             if use_lut:
-                # tables resampled on a uniform grid of g in [0, 1]: an index, not a search
-                g = (c - a) / two * (g_tab.size - 1)
-                if g <= 0:
-                    v = s_tab[0]
-                elif g >= g_tab.size - 1:
-                    v = s_tab[-1]
-                else:
-                    i = int(g)
-                    f = g - i
-                    v = s_tab[i] * (1 - f) + s_tab[i + 1] * f
+                # tables resampled on a uniform grid of g in [0, 1]: an index, not a search (float32,
+                # clamped without branches: the loop stays cheap)
+                g = min(max((c - a) / two * np.float32(g_tab.size - 1), np.float32(0.0)), np.float32(g_tab.size - 1.001))
+                i = int(g)
+                f = g - np.float32(i)
+                v = s_tab[i] + f * (s_tab[i + 1] - s_tab[i])
             else:
                 v = d / two
             sine[y, x] = min(max(v, -1.0), 1.0)
@@ -119,7 +115,7 @@ def fringe_maps(pos: np.ndarray, neg: np.ndarray, white: np.ndarray,
         g_tab, s_tab = grid, np.interp(grid, np.asarray(sine_lut[0], np.float64), np.asarray(sine_lut[1], np.float64))
     else:
         g_tab, s_tab = np.zeros(2), np.zeros(2)
-    _maps_kernel(p, n, w, np.asarray(g_tab, np.float64), np.asarray(s_tab, np.float64), sine_lut is not None,
+    _maps_kernel(p, n, w, np.asarray(g_tab, np.float32), np.asarray(s_tab, np.float32), sine_lut is not None,
                  diff, sine, mod, wf)
     return FringeMaps(diff=diff, sine=sine, modulation=mod, white=wf)
 
