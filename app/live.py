@@ -259,10 +259,22 @@ class FrameQueue:
 
 
 def default_reconstruct():
-    """The RECON engineer's ``fringescan.reconstruction.reconstruct_frame``."""
+    """``fringescan.reconstruction.reconstruct_frame``."""
     from fringescan.reconstruction import reconstruct_frame
 
     return reconstruct_frame
+
+
+def _warm_up(rig, fuser=None) -> None:
+    """Compile (or load from the disk cache) the reconstruction's kernels, and the fuser's, on a
+    synthetic frame: the first real frame then costs what every frame costs."""
+    from fringescan.reconstruction import reconstruct_frame, warm_up_frame
+
+    result = reconstruct_frame(rig, warm_up_frame(rig))
+    if fuser is not None:
+        fuser.push(result)
+        fuser.push(result)
+        fuser.reset()
 
 
 @dataclass(frozen=True, eq=False)
@@ -291,6 +303,11 @@ def _reconstruction_process(conn, rig, fuse_window: int) -> None:
         from fringescan.spacetime import TemporalFuser
 
         fuser = TemporalFuser(rig, window=fuse_window)
+    try:
+        _warm_up(rig, fuser)
+        conn.send("ready")
+    except Exception as exc:  # not fatal: the first frame compiles instead
+        conn.send(RuntimeError(f"warm-up failed: {type(exc).__name__}: {exc}"))
     while True:
         try:
             frame = conn.recv()
@@ -328,17 +345,36 @@ class ProcessReconstructor:
         self._start()
 
     def _start(self) -> None:
+        self._ready = False  # the process says "ready" once its kernels are compiled
         self._conn, child = self._mp.Pipe()
         self._proc = self._mp.Process(target=_reconstruction_process, args=(child, self.rig, self.fuse_window),
                                       name="fringescan-reconstruction", daemon=True)
         self._proc.start()
         child.close()
 
+    def wait_ready(self, timeout_s: float | None = None) -> bool:
+        """Wait until the process has compiled its kernels (a minute on a first run, a few seconds
+        from the cache); False if ``timeout_s`` passed first.  A failed warm-up is logged, not raised."""
+        if self._ready:
+            return True
+        if not self._conn.poll(timeout_s):
+            return False
+        try:
+            msg = self._conn.recv()
+        except (EOFError, OSError):
+            raise RuntimeError(f"the reconstruction process ended while starting (exit code {self._proc.exitcode})") \
+                from None
+        if isinstance(msg, Exception):
+            log.warning("reconstruction process: %s", msg)
+        self._ready = True
+        return True
+
     def __call__(self, rig, frame) -> RemoteResult:
         if not self._proc.is_alive():
             code = self._proc.exitcode
             self._start()  # one frame lost to a crash, not the whole scan
             raise RuntimeError(f"the reconstruction process had died (exit code {code}); restarted it")
+        self.wait_ready()
         self._conn.send(frame)
         try:
             out = self._conn.recv()
@@ -644,10 +680,26 @@ class Scanner:
         self.assembler = TripletAssembler(self.counters, check=lambda t: triplet_fault(
             t, min_white_gain=capture.min_white_gain, max_pos_neg_correlation=capture.max_pos_neg_correlation))
         self._stop = threading.Event()
+        self._prepared = False
 
     def request_stop(self) -> None:
         """Ask the capture loop to stop after the current pattern (thread-safe)."""
         self._stop.set()
+
+    def prepare(self, timeout_s: float = 600.0) -> float:
+        """Get the reconstruction ready before any pattern is shown: its kernels compile on a first
+        run (about a minute; later runs load them from the disk cache in seconds), which would
+        otherwise stall the first frame and the capture queue behind it.  Returns the seconds it
+        took; `run` calls it when the caller did not."""
+        t0 = time.monotonic()
+        rec = self.worker.reconstruct
+        if hasattr(rec, "wait_ready"):
+            if not rec.wait_ready(timeout_s):
+                raise ScanError(f"the reconstruction process was not ready after {timeout_s:.0f} s")
+        elif rec is default_reconstruct():
+            _warm_up(self.devices.rig, self.worker.fuser)
+        self._prepared = True
+        return time.monotonic() - t0
 
     def run(self, frames: int | None = None) -> ScanReport:
         """Capture ``frames`` triplets (None: until `request_stop` or Ctrl-C); returns the report.
@@ -656,6 +708,12 @@ class Scanner:
         """
         d = self.devices
         started_cams = []
+        if not self._prepared:
+            try:
+                self.prepare()
+            except ScanError as exc:
+                self.report.error = str(exc)
+                return self.report
         self.worker.start()
         t_start = time.monotonic()
         try:

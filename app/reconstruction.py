@@ -356,3 +356,39 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     clock.ms["total"] = sum(clock.ms.values())
     return FrameResult(frame.index, cloud, maps, sparse, axis, clock.ms, warnings, rect,
                        {"left": disp_l, "right": disparity["right"]})
+
+
+def warm_up_frame(rig: Rig, channels: int = 1, dtype=np.uint8) -> StereoFrame:
+    """A synthetic frame of the rig's size: a textured plane at 700 mm under vertical fringes, seen by
+    both cameras (the right view shifted by the plane's disparity).  No face is in it, so the
+    modulation fallback runs, and it has matches for every later stage."""
+    from .core.records import Triplet
+
+    rng = np.random.default_rng(0)
+    B = float(np.linalg.norm(rig.T))
+    top = 255.0 if np.dtype(dtype) == np.uint8 else 65535.0
+    trips = {}
+    for cam in ("left", "right"):
+        model = getattr(rig, cam)
+        w, h = model.size
+        shift = 0.0 if cam == "left" else float(model.K[0, 0]) * B / 700.0
+        x = np.arange(w, dtype=np.float64)[None, :] + shift
+        y = np.arange(h, dtype=np.float64)[:, None]
+        # smooth texture that moves with the fringes (the same surface in both views)
+        tex = 0.75 + 0.2 * np.sin(x / 37.0 + 0.3 * np.sin(y / 53.0)) * np.cos(y / 29.0 + x / 91.0)
+        s = np.sin(2.0 * np.pi * x / 12.0) * np.ones((h, 1))
+        imgs = [np.clip(top * tex * (0.5 + 0.4 * v) + rng.normal(0, 0.004 * top, (h, w)), 0, top).astype(dtype)
+                for v in (s, -s, np.ones_like(s))]
+        if channels == 3:
+            imgs = [np.repeat(a[..., None], 3, axis=2) for a in imgs]
+        trips[cam] = Triplet(*imgs)
+    return StereoFrame(index=0, left=trips["left"], right=trips["right"])
+
+
+def warm_up(rig: Rig, channels: int = 1, dtype=np.uint8) -> float:
+    """Reconstruct :func:`warm_up_frame` once so that every numba kernel is compiled (or loaded from
+    its on-disk cache) before a live scan starts; returns the seconds it took.  ``channels`` and
+    ``dtype`` as the cameras deliver them (kernels compile once per image type)."""
+    t0 = time.perf_counter()
+    reconstruct_frame(rig, warm_up_frame(rig, channels, dtype))
+    return time.perf_counter() - t0

@@ -37,10 +37,9 @@ def test_100_triplets_no_unexpected_drop_at_the_simulators_rate(frames, settle_s
     assert (c.triplets_accepted, c.discarded_torn, c.discarded_incomplete, c.discarded_out_of_order,
             c.images_timed_out) == (frames, 0, 0, 0, 0)
     assert devices.extra["pair"].renders == 3 * frames  # both cameras of a trigger share one render
-    # every accepted triplet was reconstructed, dropped-oldest by design (the reconstruction is slower
-    # than capture here), or still in progress at stop: none lost otherwise
+    # every accepted triplet was reconstructed, dropped-oldest by design (where the reconstruction falls
+    # behind capture), or still in progress at stop: none lost otherwise
     assert c.reconstructed + c.queue_dropped + c.unfinished_at_stop == frames and c.reconstruct_errors == 0
-    assert c.queue_dropped >= 1  # capture never waited for the worker
     # at the simulator's rate: each pattern costs the vsyncs that settle + trigger + exposure + transfer need
     sc = SIM
     per_pattern_s = settle_s + sc.trigger_latency_s + sc.exposure_s + sc.transfer_s

@@ -129,6 +129,9 @@ def test_ctrl_c_stops_cleanly_within_2_s(tmp_path):
                              "--save", str(path)], stderr=subprocess.PIPE, text=True,
                             env=dict(os.environ, PYTHONUNBUFFERED="1"))
     try:
+        # the reconstruction is made ready (kernels compiled or loaded) before any pattern is shown
+        assert "preparing the reconstruction" in proc.stderr.readline()
+        assert "reconstruction ready in" in proc.stderr.readline()
         assert "scanning with the sim rig" in proc.stderr.readline()
         deadline = time.monotonic() + 60
         while not proc.stderr.readline().startswith("frame 1:"):  # two clouds reached the viewer

@@ -153,3 +153,17 @@ def test_simulated_scenes_against_truth(tmp_path, scene, seed, period):
     surf = visible_lit_truth_points(truth, 0)
     # at 480x360 the limb of a sphere and the dark hair of the head are a large share of the surface
     assert completeness(res.cloud.points, surf) > {"plane": 0.9, "sphere": 0.85, "head": 0.5}[scene]
+
+
+@pytest.mark.parametrize("size, channels", [((320, 240), 1), ((480, 360), 3)])
+def test_warm_up_frame_runs_every_stage(size, channels):
+    # the live scan compiles the kernels on this frame before any pattern is shown: it must reach the
+    # dense stages (a frame rejected early would leave them to compile on the first real frame)
+    from fringescan.reconstruction import warm_up_frame
+
+    ar = make_rig(size=size, period_cam_px=11.0)
+    frame = warm_up_frame(ar.rig, channels=channels)
+    assert frame.left.size == size and frame.left.pos.ndim == (3 if channels == 3 else 2)
+    res = reconstruct_frame(ar.rig, frame)
+    assert not res.warnings and res.axis is not None
+    assert len(res.cloud) > 0.3 * size[0] * size[1]

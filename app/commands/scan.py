@@ -42,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
 
     from fringescan import viewer
     from fringescan.config import ScanConfig, config_to_toml, load_config
-    from fringescan.live import Scanner, SessionRecorder, ViewerSink, open_devices
+    from fringescan.live import ScanError, Scanner, SessionRecorder, ViewerSink, open_devices
 
     if args.frames < 0:
         raise ValueError(f"--frames must be >= 0, got {args.frames}")
@@ -78,6 +78,13 @@ def run(args: argparse.Namespace) -> int:
             return latency_ms
 
         scanner.worker.on_result = on_result
+        print("preparing the reconstruction (a first run on this machine compiles its kernels: about a minute)",
+              file=sys.stderr, flush=True)
+        try:
+            print(f"reconstruction ready in {scanner.prepare():.1f} s", file=sys.stderr, flush=True)
+        except ScanError as exc:
+            print(f"fringescan scan: error: {exc}", file=sys.stderr)
+            return 2
         print(f"scanning with the {cfg.backend} rig"
               + (f" ({cfg.sim.scene}, {cfg.sim.size[0]}x{cfg.sim.size[1]})" if cfg.backend == "sim" else "")
               + (f", {args.frames} triplets" if args.frames else ", Ctrl-C to stop"), file=sys.stderr, flush=True)
