@@ -26,11 +26,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .core.cpd import CPDOptions, CPDResult, register, voxel_subsample
+from .core.cpd import CPDOptions, CPDResult, DisplacementField, ransac_rigid, refit_field, register, voxel_subsample
 from .core.records import DenseMaps, PointCloud
 from .core.rig import Rig
 from .core.superres import SuperResOptions, super_resolve
-from .core.temporal import fit_ray_homography, nanmedian_filter, normal_map, project_rays
+from .core.temporal import fit_ray_homography, nanmedian_filter, normal_map, project_rays, texture_flow
 
 CAMERAS = ("left", "right")
 
@@ -57,10 +57,22 @@ class TemporalOptions:
         lie within that data's local range envelope (else it is across a depth discontinuity).
     min_noise_mm : floor on the noise scale handed to the super-resolution (below it the L1 prior would
         flatten real detail).
+    flow_refine : refine the CPD motion by texture flow between the previous and the newest frame (CPD
+        matches shapes: on smooth cheeks points slide along the surface; the texture pins them).
+    flow_stride : every how many camera pixels a flow correspondence enters the refit of the field.
+    flow_window_px : Lucas-Kanade window (Gaussian sigma), camera pixels.
+    flow_prior : weight of the CPD field in the refit (relative; small: dense correspondences decide).
+    min_flow_points : fewer good flow correspondences than this keep the CPD field as it is.
+    feature_init : start CPD from the rigid motion of texture feature matches (ORB, RANSAC) between the
+        previous and the newest frame: a head turning several degrees a frame slides its points farther
+        along the surface than CPD alone recovers.
+    feature_min_inliers : fewer RANSAC inliers than this: CPD starts from no motion.
+    flow_max_change_mm : a refined field that moves the registration points by more than this (median)
+        from where CPD put them is refused (the flow only corrects sliding of about a pixel).
     cpd, superres : options of the two stages.
     """
 
-    registration_points: int = 2000
+    registration_points: int = 1000
     min_agreement: float = 0.6
     gate_sigmas: float = 4.0
     min_gate_mm: float = 1.0
@@ -73,6 +85,14 @@ class TemporalOptions:
     fill_margin_px: int = 3
     min_noise_mm: float = 0.05
     bias_clip_mm: float = 2.0
+    flow_refine: bool = True
+    flow_stride: int = 3
+    flow_window_px: float = 5.0
+    flow_prior: float = 1e-4
+    min_flow_points: int = 300
+    flow_max_change_mm: float = 1.5
+    feature_init: bool = True
+    feature_min_inliers: int = 25
     cpd: CPDOptions = field(default_factory=CPDOptions)
     superres: SuperResOptions = field(default_factory=SuperResOptions)
 
@@ -127,6 +147,8 @@ class _Stored:
     points: dict[str, np.ndarray]     # (N, 3) float32 mm
     colors: dict[str, np.ndarray]     # (N, 3) float32
     reg_points: np.ndarray            # (S, 3) float64 mm, in this frame's own coordinates
+    # per camera, its own crop for the texture flow: ((u0, v0), xyz (h, w, 3), grey (h, w), keep (h, w))
+    crops: dict[str, tuple] = field(default_factory=dict)
 
 
 class TemporalFuser:
@@ -254,7 +276,7 @@ class TemporalFuser:
             H = self._grid_projection(cam, m, report)
             lo, hi = _range_envelope(ref, opt.fill_margin_px)
             cams[cam] = dict(box=(u0, v0, u1 - u0, v1 - v0), ref=ref, gate=gate, keep=keep, H=H,
-                             ref_lo=lo, ref_hi=hi,
+                             ref_lo=lo, ref_hi=hi, ref_span=hi - lo,
                              xyz=xyz, tex=m.texture[v0:v1, u0:u1], valid=valid)
             report.noise_mm[cam] = noise
             report.kept[cam] = float(keep.sum() / max(valid.sum(), 1))
@@ -279,9 +301,15 @@ class TemporalFuser:
         if self._frames:
             prev = self._frames[-1]
             try:
-                reg = register(prev.reg_points, reg_points, opt.cpd, target_normals=reg_normals)
-                report.registration = reg
+                initial = self._feature_motion(prev, cams, report) if opt.feature_init else None
+                lap("features")
+                reg = register(prev.reg_points, reg_points, opt.cpd, target_normals=reg_normals, initial=initial)
                 agreement = self._agreement(reg.moved, cams)
+                lap("registration")
+                if opt.flow_refine and agreement >= opt.min_agreement:
+                    reg, agreement = self._refine_by_flow(reg, agreement, prev, cams, report)
+                    lap("flow")
+                report.registration = reg
             except (ValueError, np.linalg.LinAlgError) as exc:
                 reg, agreement = None, 0.0
                 report.warnings.append(f"registration failed: {exc}")
@@ -317,11 +345,12 @@ class TemporalFuser:
                 prng = np.linalg.norm(ray, axis=1)
                 refv, slope = _sample_reference(c["ref"], puv[:, 0] - u0, puv[:, 1] - v0)
                 corrected = np.ones(len(p), bool)
+                local_spread = np.zeros(len(p), np.float32)
                 if opt.bias_px > 0:
                     # what the sparse registration left: a smooth range offset against the newest frame,
                     # measured densely and removed along each camera ray
-                    bias, corrected = _smooth_bias(prng - refv, puv[:, 0] - u0, puv[:, 1] - v0,
-                                                   c["ref"].shape, opt.bias_px, opt.bias_clip_mm)
+                    bias, corrected, local_spread = _smooth_bias(prng - refv, puv[:, 0] - u0, puv[:, 1] - v0,
+                                                                 c["ref"].shape, opt.bias_px, opt.bias_clip_mm)
                     prng = prng - bias
                     p = p - ray * (bias / np.maximum(prng + bias, 1e-6))[:, None]
                 resid = prng - refv
@@ -329,10 +358,13 @@ class TemporalFuser:
                 spread = float(1.4826 * np.median(np.abs(resid[fin]))) if fin.sum() >= 16 else np.inf
                 report.spread_mm.setdefault(cam, []).append(spread)
                 tgate = max(opt.temporal_gate_mm, opt.gate_sigmas * report.noise_mm[cam])
-                # a hole is filled only by a well-registered frame, and only as far as the range correction
-                # measured against the newest frame reaches (beyond it the motion field is extrapolated)
+                # a hole is filled only by a well-registered frame, only as far as the range correction
+                # measured against the newest frame reaches (beyond it the motion field is extrapolated), and
+                # only where that frame agrees with the newest one around the hole too (where the motion is
+                # not smooth, as between chin and neck, the field is wrong and the residuals there show it)
+                fill_ok = max(opt.fill_max_spread_mm, 2.0 * report.noise_mm[cam])
                 w = np.where(fin, np.abs(resid) <= tgate + 0.25 * slope,
-                             (spread <= max(opt.fill_max_spread_mm, 2.0 * report.noise_mm[cam])) & corrected)
+                             (spread <= fill_ok) & corrected & (local_spread <= 2.0 * fill_ok))
                 # a sample that fills a hole must not sit beside the newest frame's data at another depth:
                 # that is a depth discontinuity (nose side, face border), where filling makes flying points
                 lo_v, _ = _sample_reference(c["ref_lo"], puv[:, 0] - u0, puv[:, 1] - v0)
@@ -364,6 +396,14 @@ class TemporalFuser:
                                 dataclasses.replace(opt.superres, iterations=0, robust_passes=0))
             valid = sr.valid & np.isfinite(sr.image[0]) & np.all(np.isfinite(tex.image), axis=0)
             gu, gv = sr.camera_coords()
+            # an HR range between two depths of the newest frame (a pixel straddling a depth step mixes
+            # samples of both sides) is a flying point: keep an HR pixel only near one of its camera
+            # pixels' reference ranges (or where the newest frame has none: a filled hole); the
+            # tolerance is the gate plus what the local range slope gives over a pixel (steep face sides)
+            nearest = _nearest_corner_gap(c["ref"], gu - u0, gv - v0, sr.image[0])
+            span, _ = _sample_reference(c["ref_span"], (gu - u0).ravel(), (gv - v0).ravel())
+            per_px = np.nan_to_num(span.reshape(gu.shape), nan=0.0) / (2 * opt.fill_margin_px + 1)
+            valid &= ~(nearest > c["gate"] + 1.5 * per_px)
             rays = np.stack([gu, gv, np.ones_like(gu)], -1) @ np.linalg.inv(c["H"]).T
             rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
             xyz_hr = (self.centres[cam] + rays * sr.image[0][..., None]).astype(np.float32)
@@ -382,7 +422,8 @@ class TemporalFuser:
             index=index,
             points={cam: c["xyz"][c["keep"]].astype(np.float32) for cam, c in cams.items()},
             colors={cam: c["tex"][c["keep"]].astype(np.float32) for cam, c in cams.items()},
-            reg_points=reg_points))
+            reg_points=reg_points,
+            crops={cam: ((c["box"][0], c["box"][1]), c["xyz"], _grey(c["tex"]), c["keep"]) for cam, c in cams.items()}))
         keep_frames = self.window - 1          # the next frame fuses with at most K - 1 earlier ones
         del self._frames[:len(self._frames) - keep_frames]
         report.fused = True
@@ -390,6 +431,101 @@ class TemporalFuser:
         report.timings_ms["total"] = 1000 * (time.perf_counter() - t_start)
         return PointCloud(np.concatenate(out_pts).astype(np.float32), np.concatenate(out_col),
                           np.concatenate(out_src))
+
+    def _feature_motion(self, prev: _Stored, cams: dict, report: FusionReport):
+        """Rigid (R, t) from ORB matches of the previous and newest frames' textures lifted to 3D by their
+        maps (RANSAC), or None when too few matches agree."""
+        import cv2
+
+        orb = cv2.ORB_create(nfeatures=1500, fastThreshold=10)
+        matcher = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True)
+        src, dst = [], []
+        for cam, c in cams.items():
+            if cam not in prev.crops:
+                continue
+            _, pxyz, pgrey, pkeep = prev.crops[cam]
+            found = []
+            for grey, keep in ((pgrey, pkeep), (_grey(c["tex"]), c["keep"])):
+                mask = cv2.erode(keep.astype(np.uint8), np.ones((9, 9), np.uint8))
+                kp, des = orb.detectAndCompute(np.clip(grey, 0, 255).astype(np.uint8), mask)
+                found.append((kp, des))
+            (kp0, d0), (kp1, d1) = found
+            if d0 is None or d1 is None or len(kp0) < 3 or len(kp1) < 3:
+                continue
+            matches = matcher.match(d0, d1)
+            if not matches:
+                continue
+            i0 = np.array([kp0[m.queryIdx].pt for m in matches])
+            i1 = np.array([kp1[m.trainIdx].pt for m in matches])
+            r0, r1 = np.rint(i0).astype(int), np.rint(i1).astype(int)
+            p0 = pxyz[r0[:, 1], r0[:, 0]]
+            p1 = c["xyz"][r1[:, 1], r1[:, 0]]
+            ok = pkeep[r0[:, 1], r0[:, 0]] & c["keep"][r1[:, 1], r1[:, 0]]
+            src.append(p0[ok])
+            dst.append(p1[ok])
+        if not src:
+            return None
+        fit = ransac_rigid(np.concatenate(src), np.concatenate(dst), seed=len(self._frames))
+        if fit is None or fit[2].sum() < self.options.feature_min_inliers:
+            n = 0 if fit is None else int(fit[2].sum())
+            report.warnings.append(f"texture features: {n} consistent matches < {self.options.feature_min_inliers}: "
+                                   "CPD starts from no motion")
+            return None
+        return fit[0], fit[1]
+
+    def _refine_by_flow(self, reg: CPDResult, agreement: float, prev: _Stored, cams: dict,
+                        report: FusionReport) -> tuple[CPDResult, float]:
+        """The CPD result with its field refitted to dense correspondences from texture flow, and its
+        agreement.  Per camera, each pixel of the previous frame, moved by the field and projected into the
+        newest frame, is slid until its texture matches there; its correspondence is the newest frame's
+        surface (reference range) at that place.  The refit is refused (CPD's field kept) when it moves
+        the registration points farther than the flow may correct, or agrees worse with the new frame."""
+        refined = self._flow_field(reg.field, prev, cams, report)
+        if refined is reg.field:
+            return reg, agreement
+        moved = refined(prev.reg_points).astype(np.float64)
+        change = float(np.median(np.linalg.norm(moved - reg.moved, axis=1)))
+        new_agreement = self._agreement(moved, cams)
+        if change > self.options.flow_max_change_mm or new_agreement < agreement - 0.05:
+            report.warnings.append(f"texture-flow refinement refused (moves points by {change:.2f} mm, "
+                                   f"agreement {agreement:.0%} -> {new_agreement:.0%}): CPD motion kept")
+            return reg, agreement
+        return dataclasses.replace(reg, field=refined, moved=moved), new_agreement
+
+    def _flow_field(self, reg_field: DisplacementField, prev: _Stored, cams: dict,
+                    report: FusionReport) -> DisplacementField:
+        opt = self.options
+        src, dst = [], []
+        for cam, c in cams.items():
+            if cam not in prev.crops:
+                continue
+            (pu0, pv0), pxyz, pgrey, pkeep = prev.crops[cam]
+            u0, v0 = c["box"][:2]
+            vs, us = np.nonzero(pkeep)
+            p = pxyz[vs, us]
+            uv = project_rays(c["H"], reg_field(p), self.centres[cam]) - [u0, v0]
+            uv_map = np.full(pkeep.shape + (2,), np.nan, np.float32)
+            uv_map[vs, us] = uv
+            # pixels of the newest frame with a reference range: where the correspondence can be read
+            have_ref = np.isfinite(c["ref"])
+            s = opt.flow_stride
+            uv_new, ok = texture_flow(pgrey, pkeep, _grey(c["tex"]), have_ref, uv_map, window_px=opt.flow_window_px,
+                                      stride=s)
+            pick = (vs % s == 0) & (us % s == 0)
+            pick[pick] = ok[vs[pick] // s, us[pick] // s]
+            uvp = uv_new[vs[pick] // s, us[pick] // s].astype(np.float64)
+            rng_, _ = _sample_reference(c["ref"], uvp[:, 0], uvp[:, 1])
+            fin = np.isfinite(rng_)
+            pix = np.stack([uvp[fin, 0] + u0, uvp[fin, 1] + v0, np.ones(int(fin.sum()))], 1)
+            rays = pix @ np.linalg.inv(c["H"]).T
+            rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+            src.append(p[pick][fin].astype(np.float64))
+            dst.append(self.centres[cam] + rays * rng_[fin, None].astype(np.float64))
+        n = sum(len(a) for a in src)
+        if n < opt.min_flow_points:
+            report.warnings.append(f"texture flow gave {n} correspondences < {opt.min_flow_points}: CPD motion kept")
+            return reg_field
+        return refit_field(reg_field, np.concatenate(src), np.concatenate(dst), prior=opt.flow_prior)
 
     def _agreement(self, points: np.ndarray, cams: dict) -> float:
         """Share of ``points`` that land on a camera's reference and agree with it within its gate."""
@@ -408,10 +544,34 @@ class TemporalFuser:
         return float(agree.sum() / seen.sum())
 
 
+def _nearest_corner_gap(img: np.ndarray, u: np.ndarray, v: np.ndarray, value: np.ndarray) -> np.ndarray:
+    """Smallest |value - corner| over the finite of the four ``img`` pixels around each (u, v) (crop pixel
+    coordinates, any shape); NaN where none is finite or (u, v) is outside."""
+    h, w = img.shape
+    j0 = np.floor(u).astype(np.int64)
+    i0 = np.floor(v).astype(np.int64)
+    gap = np.full(u.shape, np.inf, np.float32)
+    for di in (0, 1):
+        for dj in (0, 1):
+            ii, jj = i0 + di, j0 + dj
+            inside = (ii >= 0) & (ii < h) & (jj >= 0) & (jj < w)
+            corner = np.where(inside, img[np.clip(ii, 0, h - 1), np.clip(jj, 0, w - 1)], np.nan)
+            d = np.abs(value - corner)
+            gap = np.where(np.isfinite(d), np.minimum(gap, d), gap)
+    gap[~np.isfinite(gap)] = np.nan
+    return gap
+
+
+def _grey(texture: np.ndarray) -> np.ndarray:
+    """(h, w) float32 grey levels of an (h, w, 3) texture."""
+    return texture.astype(np.float32).mean(axis=2)
+
+
 def _smooth_bias(residual: np.ndarray, u: np.ndarray, v: np.ndarray, shape: tuple[int, int],
                  sigma_px: float, clip_mm: float) -> np.ndarray:
     """Low-pass of scattered range residuals (normalised Gaussian convolution on the crop grid), read back
-    at each sample (0 where no residual is near), and whether a residual was near.
+    at each sample (0 where no residual is near), whether a residual was near, and the residuals' local
+    standard deviation around that low-pass (inf where none is near).
     residual, u, v : (N,) (NaN residual: no reference)."""
     import cv2
 
@@ -425,12 +585,17 @@ def _smooth_bias(residual: np.ndarray, u: np.ndarray, v: np.ndarray, shape: tupl
     k = int(2 * np.ceil(3 * sigma_px) + 1)
     num = cv2.GaussianBlur(num, (k, k), sigma_px)
     den = cv2.GaussianBlur(den, (k, k), sigma_px)
+    sq = cv2.GaussianBlur(np.bincount(idx, residual[ok] ** 2, minlength=h * w).reshape(h, w).astype(np.float32),
+                          (k, k), sigma_px)
     near = den > 0.05
     field = np.where(near, num / np.maximum(den, 1e-6), 0.0)
+    spread = np.where(near, np.sqrt(np.maximum(sq / np.maximum(den, 1e-6) - field**2, 0.0)), np.inf)
     inside = np.isfinite(u) & np.isfinite(v) & (u > -0.5) & (u < w - 0.5) & (v > -0.5) & (v < h - 0.5)
     out = field[iv, iu].astype(np.float32)
     out[~inside] = 0.0
-    return out, near[iv, iu] & inside
+    local = spread[iv, iu].astype(np.float32)
+    local[~inside] = np.inf
+    return out, near[iv, iu] & inside, local
 
 
 def _range_envelope(ref: np.ndarray, radius: int) -> tuple[np.ndarray, np.ndarray]:
@@ -442,8 +607,9 @@ def _range_envelope(ref: np.ndarray, radius: int) -> tuple[np.ndarray, np.ndarra
     fin = np.isfinite(ref)
     lo = cv2.erode(np.where(fin, ref, np.inf).astype(np.float32), k)
     hi = cv2.dilate(np.where(fin, ref, -np.inf).astype(np.float32), k)
-    lo[~np.isfinite(lo)] = np.nan
-    hi[~np.isfinite(hi)] = np.nan
+    # beyond the image border OpenCV pads with +-FLT_MAX, finite: treat as "no value" too
+    lo[~(np.abs(lo) < 1e30)] = np.nan
+    hi[~(np.abs(hi) < 1e30)] = np.nan
     return lo, hi
 
 

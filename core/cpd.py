@@ -233,7 +233,8 @@ def _rotation(w: np.ndarray) -> np.ndarray:
 
 
 def register(source: np.ndarray, target: np.ndarray, options: CPDOptions | None = None,
-             gate_mm: float = 1.0, target_normals: np.ndarray | None = None) -> CPDResult:
+             gate_mm: float = 1.0, target_normals: np.ndarray | None = None,
+             initial: tuple[np.ndarray, np.ndarray] | None = None) -> CPDResult:
     """Register ``source`` onto ``target``: rigid CPD, then non-rigid CPD with a low-rank kernel.
 
     Parameters
@@ -246,6 +247,8 @@ def register(source: np.ndarray, target: np.ndarray, options: CPDOptions | None 
         in-plane part of each residual by ``options.tangential_weight`` (point-to-plane), which removes
         the pull of the camera-fixed sampling density (two frames sampled by the same cameras otherwise
         register with a motion biased towards zero).  The E-step is CPD's.
+    initial : optional rigid start (R (3, 3), t (3,) mm), e.g. from texture feature matches, for motions
+        beyond the mixture's reach (``options.max_motion_mm``).
 
     Returns
     -------
@@ -268,13 +271,16 @@ def register(source: np.ndarray, target: np.ndarray, options: CPDOptions | None 
     M = len(Y)
     estep = _EStep(X, M, options, normals)
     floor2 = options.min_sigma_mm**2
-    sigma2 = _initial_sigma2(X, Y, options)
+    R, t = np.eye(3), np.zeros(3)
+    if initial is not None:
+        R, t = np.asarray(initial[0], np.float64), np.asarray(initial[1], np.float64).reshape(3)
+        if R.shape != (3, 3) or not np.all(np.isfinite(R)) or not np.all(np.isfinite(t)):
+            raise ValueError("initial must be a finite (3, 3) rotation and (3,) translation")
+    T = Y @ R.T + t
+    sigma2 = _initial_sigma2(X, T, options)
     iterations = 0
 
     # Rigid stage (Myronenko & Song 2010, Fig. 2, without scaling: both sets are in mm).
-    R = np.eye(3)
-    t = np.zeros(3)
-    T = Y.copy()
     for _ in range(options.rigid_iterations):
         P1, Pt1, PX, A, b = estep(T, sigma2)
         Np = float(P1.sum())
@@ -381,3 +387,92 @@ def voxel_subsample(points: np.ndarray, count: int, seed: int = 0) -> np.ndarray
     if len(first) > count:
         first = rng.choice(first, count, replace=False)
     return np.sort(order[first])
+
+
+def refit_field(field: DisplacementField, source: np.ndarray, target: np.ndarray,
+                weights: np.ndarray | None = None, prior: float = 1e-3, robust_passes: int = 2) -> DisplacementField:
+    """Refit the kernel coefficients of ``field`` to known correspondences ``source -> target``.
+
+    Minimises ``sum_i w_i |f(s_i) - t_i|^2 + prior * W (c - c0)^T G (c - c0)`` over the coefficients c
+    (same rigid part, centres and width; ``c0`` the field's, ``W = sum_i w_i``): where correspondences
+    are dense the field follows them, far from them it stays the one it was.  Huber reweighting
+    (``robust_passes`` times, scale from the residuals' MAD) keeps a few wrong correspondences from
+    bending it.
+
+    source, target : (N, 3) float ndarray, mm.  weights : (N,) float >= 0 (default 1).
+    Returns a new DisplacementField.
+    """
+    source = _check_points("source", source)
+    target = _check_points("target", target)
+    if source.shape != target.shape:
+        raise ValueError(f"source and target must have the same shape, got {source.shape} and {target.shape}")
+    w = np.ones(len(source)) if weights is None else np.asarray(weights, np.float64)
+    if w.shape != (len(source),) or not np.all(np.isfinite(w)) or np.any(w < 0):
+        raise ValueError("weights must be (N,) finite and >= 0")
+    if not prior > 0:
+        raise ValueError(f"prior must be > 0, got {prior}")
+    L = len(field.centres)
+    if L == 0:
+        return field
+    q = source @ field.R.T + field.t
+    inv2b = -0.5 / field.beta_mm**2
+
+    def kernel(a, b):
+        d2 = np.sum(a * a, 1)[:, None] + np.sum(b * b, 1)[None, :] - 2.0 * (a @ b.T)
+        return np.exp(np.maximum(d2, 0.0) * inv2b)
+
+    G = kernel(q, field.centres)                                 # (N, L)
+    Gll = kernel(field.centres, field.centres) + 1e-8 * np.eye(L)
+    c0 = field.coeffs
+    d = target - q
+    wk = w.copy()
+    coeffs = c0
+    for p in range(robust_passes + 1):
+        lam = prior * max(float(wk.sum()), 1e-9)
+        lhs = (G * wk[:, None]).T @ G + lam * Gll
+        rhs = G.T @ (wk[:, None] * d) + lam * (Gll @ c0)
+        try:
+            coeffs = np.linalg.solve(lhs, rhs)
+        except np.linalg.LinAlgError:
+            coeffs = np.linalg.lstsq(lhs, rhs, rcond=None)[0]
+        if p == robust_passes:
+            break
+        r = np.linalg.norm(G @ coeffs - d, axis=1)
+        k = max(1.345 * 1.4826 * float(np.median(r[w > 0])), 1e-6)
+        wk = w * np.minimum(1.0, k / np.maximum(r, 1e-12))
+    return DisplacementField(field.R, field.t, field.centres, coeffs, field.beta_mm)
+
+
+def rigid_fit(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares rotation R and translation t with ``target ~ source @ R.T + t`` (Kabsch), (N, 3) mm."""
+    ms, mt = source.mean(0), target.mean(0)
+    U, _, Vt = np.linalg.svd((target - mt).T @ (source - ms))
+    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    return R, mt - R @ ms
+
+
+def ransac_rigid(source: np.ndarray, target: np.ndarray, inlier_mm: float = 1.5, trials: int = 200,
+                 seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Rigid motion of putative matches ``source[i] -> target[i]`` ((N, 3) mm) by RANSAC on 3-point samples,
+    refitted on the inliers; returns (R, t, inlier mask) or None with fewer than 3 matches."""
+    source = np.asarray(source, np.float64)
+    target = np.asarray(target, np.float64)
+    n = len(source)
+    if n < 3 or target.shape != source.shape:
+        return None
+    rng = np.random.default_rng(seed)
+    best = None
+    for _ in range(trials):
+        pick = rng.choice(n, 3, replace=False)
+        R, t = rigid_fit(source[pick], target[pick])
+        inl = np.linalg.norm(source @ R.T + t - target, axis=1) < inlier_mm
+        if best is None or inl.sum() > best.sum():
+            best = inl
+    if best.sum() < 3:
+        return None
+    for _ in range(2):
+        R, t = rigid_fit(source[best], target[best])
+        best = np.linalg.norm(source @ R.T + t - target, axis=1) < inlier_mm
+        if best.sum() < 3:
+            return None
+    return R, t, best

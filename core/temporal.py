@@ -436,3 +436,118 @@ def normal_map(xyz: np.ndarray, valid: np.ndarray, radius: int = 2) -> np.ndarra
     with np.errstate(divide="ignore", invalid="ignore"):
         n /= np.linalg.norm(n, axis=2, keepdims=True)
     return n.astype(np.float32)
+
+
+# ----------------------------------------------------------------------------------------------------
+# texture flow: what a smooth point-set registration cannot see (sliding along a smooth surface)
+# ----------------------------------------------------------------------------------------------------
+
+def _masked_blur(img: np.ndarray, mask: np.ndarray, sigma: float) -> np.ndarray:
+    """Gaussian blur of ``img`` over ``mask`` only (normalised convolution); 0 outside the mask."""
+    import cv2
+
+    k = int(2 * np.ceil(3 * sigma) + 1)
+    num = cv2.GaussianBlur(np.where(mask, img, 0).astype(np.float32), (k, k), sigma)
+    den = cv2.GaussianBlur(mask.astype(np.float32), (k, k), sigma)
+    out = num / np.maximum(den, 1e-6)
+    out[~mask] = 0.0
+    return out
+
+
+def _masked_highpass(img: np.ndarray, mask: np.ndarray, sigma: float) -> np.ndarray:
+    """``img`` minus its Gaussian low-pass over ``mask`` (normalised convolution), 0 outside the mask:
+    removes shading and exposure changes, keeps the texture."""
+    import cv2
+
+    k = int(2 * np.ceil(3 * sigma) + 1)
+    m = mask.astype(np.float32)
+    num = cv2.GaussianBlur(np.where(mask, img, 0).astype(np.float32), (k, k), sigma)
+    den = cv2.GaussianBlur(m, (k, k), sigma)
+    out = img.astype(np.float32) - num / np.maximum(den, 1e-6)
+    out[~mask] = 0.0
+    return out
+
+
+def texture_flow(template: np.ndarray, template_mask: np.ndarray, image: np.ndarray, image_mask: np.ndarray,
+                 uv: np.ndarray, window_px: float = 5.0, max_flow_px: float = 4.0,
+                 scales: tuple[float, ...] = (2.0, 0.8), iterations: int = 3,
+                 stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Correct predicted positions ``uv`` of a template's pixels in another image by Lucas-Kanade flow.
+
+    Each template pixel (i, j) is predicted to appear at ``uv[i, j]`` (pixel coordinates of ``image``);
+    the returned ``uv + g`` minimise ``sum_window (image(uv + g) - template)^2`` per pixel, a Gaussian
+    window of ``window_px``, both images high-passed (texture, not shading), coarse to fine over the
+    pre-blur ``scales``.  With ``stride`` > 1 only every ``stride``-th template pixel (each axis) is solved
+    (the images are still filtered at full resolution).
+
+    Parameters
+    ----------
+    template : (h, w) float ndarray, grey levels.  template_mask : (h, w) bool, pixels with data.
+    image : (H, W) float ndarray, grey levels.  image_mask : (H, W) bool.
+    uv : (h, w, 2) float ndarray, predicted (u, v) in ``image`` of every template pixel; NaN: none.
+
+    Returns
+    -------
+    uv_out : (h', w', 2) float32, corrected positions of template pixels ``[::stride, ::stride]`` (NaN where
+        ``ok`` is False).
+    ok : (h', w') bool, pixels with a well-conditioned, converged flow inside both masks.
+    """
+    import cv2
+
+    template = np.asarray(template, np.float32)
+    image = np.asarray(image, np.float32)
+    uv = np.asarray(uv, np.float32)
+    if template.ndim != 2 or template_mask.shape != template.shape or uv.shape != template.shape + (2,):
+        raise ValueError(f"template (h, w), template_mask (h, w) and uv (h, w, 2) must agree, got "
+                         f"{template.shape}, {template_mask.shape}, {uv.shape}")
+    if image.ndim != 2 or image_mask.shape != image.shape:
+        raise ValueError(f"image and image_mask must be (H, W), got {image.shape} and {image_mask.shape}")
+    if int(stride) != stride or stride < 1:
+        raise ValueError(f"stride must be an integer >= 1, got {stride}")
+    st = int(stride)
+    have = (template_mask & np.all(np.isfinite(uv), axis=2))[::st, ::st]
+    sw = window_px / st                                                   # the window on the strided grid
+    kw = int(2 * np.ceil(3 * sw) + 1)
+    win = lambda a: cv2.GaussianBlur(a, (kw, kw), sw)                     # noqa: E731
+    # the image's validity, eroded so that a sample never reads across its border
+    inner = cv2.erode(image_mask.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(np.float32)
+    base = np.where(have[..., None], uv[::st, ::st], -1e4).astype(np.float32)
+    g = np.zeros(base.shape, np.float32)
+    ok = have.copy()
+    for scale in scales:
+        k = int(2 * np.ceil(3 * scale) + 1)
+        # blurred within the masks: the background beyond a silhouette must not enter (the silhouette
+        # does not move with the surface's texture)
+        T = _masked_highpass(_masked_blur(template, template_mask, scale), template_mask, 4.0 * window_px)[::st, ::st]
+        img = _masked_highpass(_masked_blur(image, image_mask, scale), image_mask, 4.0 * window_px)
+        gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+        gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+        for _ in range(iterations):
+            mu, mv = base[..., 0] + g[..., 0], base[..., 1] + g[..., 1]
+
+            def rd(a, mu=mu, mv=mv):
+                return cv2.remap(a, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+            w = (ok & (rd(inner) > 0.999)).astype(np.float32)
+            e = rd(img) - T
+            ix, iy = rd(gx), rd(gy)
+            sxx, sxy, syy = win(w * ix * ix), win(w * ix * iy), win(w * iy * iy)
+            bx, by = win(w * ix * e), win(w * iy * e)
+            det = sxx * syy - sxy * sxy
+            # aperture problem: both eigenvalues of the structure tensor must carry texture
+            tr = sxx + syy
+            lam_min = 0.5 * (tr - np.sqrt(np.maximum(tr * tr - 4 * det, 0)))
+            good = (lam_min > 1e-3 * max(float(np.percentile(tr[have], 90)), 1e-12)) & (win(w) > 0.5)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                du = np.where(good, -(syy * bx - sxy * by) / det, 0.0)
+                dv = np.where(good, -(sxx * by - sxy * bx) / det, 0.0)
+            # one Gauss-Newton step is only trusted within about a pixel (the linearisation's reach); the
+            # flow is then smoothed over the window, as Lucas-Kanade assumes it constant there (without it
+            # the per-pixel updates feed each other's noise and the flow's fine scales grow)
+            wg = win(w)
+            for k, d in ((0, du), (1, dv)):
+                g[..., k] = win(w * (g[..., k] + np.clip(d, -1.0, 1.0))) / np.maximum(wg, 1e-6)
+        ok &= good & (np.hypot(g[..., 0], g[..., 1]) < max_flow_px)
+    out = (base + g).astype(np.float32)
+    out[~ok] = np.nan
+    return out, ok
