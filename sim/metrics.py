@@ -258,3 +258,42 @@ def usable_truth_points(truth, index: int, frame, min_modulation_dn: float = 4.0
         with np.errstate(invalid="ignore"):
             keep &= modulation_at(pts, frame, sim_rig, cam) >= min_modulation_dn
     return pts[keep]
+
+
+def seen_vertices(truth, index: int, depth_tol_mm: float = 1.0) -> np.ndarray:
+    """(V,) bool: truth-mesh vertices of frame ``index`` that at least one camera sees and the
+    projector lights in that frame (depth test against the camera's truth depth, lit where its truth
+    phase is defined)."""
+    v, _ = truth.mesh(index)
+    sim_rig = truth.sim_rig
+    seen = np.zeros(len(v), bool)
+    for cam_name in ("left", "right"):
+        cam = sim_rig.camera(cam_name)
+        R, T = sim_rig.pose(cam_name)
+        Xc = v @ R.T + T
+        uv = _project(v, cam, R, T)
+        w, h = cam.size
+        ui, vi = np.rint(uv[:, 0]).astype(np.int64), np.rint(uv[:, 1]).astype(np.int64)
+        inside = (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h) & (Xc[:, 2] > 0)
+        z = truth.depth(index, cam_name)
+        ph = truth.phase(index, cam_name)
+        ok = np.zeros(len(v), bool)
+        zi = z[vi[inside], ui[inside]]
+        ok[inside] = (np.abs(zi - Xc[inside, 2]) < depth_tol_mm) & np.isfinite(ph[vi[inside], ui[inside]])
+        seen |= ok
+    return seen
+
+
+def window_seen_truth_points(truth, index: int, window: int, depth_tol_mm: float = 1.0) -> np.ndarray:
+    """Surface points of frame ``index`` (its truth-mesh vertices, about 1 mm apart on the head) that
+    at least one camera saw, lit, in any of the last ``window`` frames: what a space-time fusion over
+    that window can complete (a region one view lost this frame was seen before).  The mesh's vertices
+    are the true correspondences between frames."""
+    v, _ = truth.mesh(index)
+    seen = np.zeros(len(v), bool)
+    for j in range(max(0, index - window + 1), index + 1):
+        vj, _ = truth.mesh(j)
+        if vj.shape != v.shape:
+            raise ValueError(f"truth meshes of frames {j} and {index} differ in vertex count: no correspondences")
+        seen |= seen_vertices(truth, j, depth_tol_mm)
+    return v[seen]

@@ -40,7 +40,12 @@ def _simulated(args: argparse.Namespace, scene: str) -> None:
         from fringescan.reconstruction import reconstruct_frame
         from fringescan.session import SessionReader
         from fringescan.sim import simulate
-        from fringescan.sim.metrics import completeness, score_against_truth, visible_lit_truth_points
+        from fringescan.sim.metrics import (
+            completeness,
+            score_against_truth,
+            visible_lit_truth_points,
+            window_seen_truth_points,
+        )
         from fringescan.sim.truth import Truth
     except ImportError as exc:
         print(f"simulator or reconstruction not available ({exc}): simulated part skipped")
@@ -68,10 +73,14 @@ def _simulated(args: argparse.Namespace, scene: str) -> None:
             s_sp, _ = score_against_truth(res.cloud.points, truth, i)
             s_fu, _ = score_against_truth(out.points, truth, i)
             surf = visible_lit_truth_points(truth, i)
+            # the measure: surface seen by at least one camera in the window (and lit)
+            seen = window_seen_truth_points(truth, i, fuser.window)
             line = (f"frame {i}: {len(res.cloud)} spatial pts, {len(out)} fused, K used {rep.frames_used}, "
                     f"{ms:.0f} ms | mean/RMS to truth mesh: spatial {s_sp.mean:.4f}/{s_sp.rms:.4f} mm, "
                     f"fused {s_fu.mean:.4f}/{s_fu.rms:.4f} mm (RMS {s_fu.rms / s_sp.rms:.2f}x) | completeness (1 mm) "
-                    f"{100 * completeness(res.cloud.points, surf):.1f}% -> {100 * completeness(out.points, surf):.1f}%")
+                    f"of the surface both cameras see now {100 * completeness(res.cloud.points, surf):.1f}% -> "
+                    f"{100 * completeness(out.points, surf):.1f}%, of the surface seen by a camera in the window "
+                    f"{100 * completeness(res.cloud.points, seen):.1f}% -> {100 * completeness(out.points, seen):.1f}%")
             if rep.registration is not None and prev_pts is not None:
                 v0, _ = truth.mesh(i - 1)
                 v1, _ = truth.mesh(i)
