@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from fringescan.core.cpd import CPDOptions, DisplacementField, farthest_point_sample, register, voxel_subsample
-from fringescan.core.temporal import SyntheticFace, normal_map, synthetic_frame
+from fringescan.core.temporal import normal_map
+from fringescan.sim.synthetic_face import SyntheticFace, synthetic_frame
 
 from test_spacetime_helpers import pair
 

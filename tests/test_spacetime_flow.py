@@ -10,7 +10,8 @@ import pytest
 from fringescan.core.cpd import DisplacementField, ransac_rigid, refit_field
 from fringescan.core.records import PointCloud
 from fringescan.core.rig import CameraModel, Rig
-from fringescan.core.temporal import SyntheticCamera, SyntheticFace, synthetic_frame, texture_flow
+from fringescan.core.temporal import texture_flow
+from fringescan.sim.synthetic_face import SyntheticCamera, SyntheticFace, synthetic_frame
 from fringescan.spacetime import TemporalFuser, TemporalOptions
 
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from fringescan.core.records import PointCloud
-from fringescan.core.temporal import SyntheticFace, surface_distance, synthetic_frame
+from fringescan.sim.synthetic_face import SyntheticFace, surface_distance, synthetic_frame
 from fringescan.spacetime import TemporalFuser, TemporalOptions
 
 from test_spacetime_helpers import frames, pair, result_of, rig_for, static_face
@@ -116,7 +116,7 @@ def test_push_never_raises_on_bad_results_and_validates_construction():
 @pytest.mark.parametrize("seed,side", [(5, 1.0), (6, -1.0)])
 def test_region_occluded_in_the_newest_frame_is_completed_while_the_face_moves(seed, side):
     from fringescan.core.records import DenseMaps
-    from fringescan.core.temporal import completeness
+    from fringescan.sim.synthetic_face import completeness
 
     cams = pair()
     face = SyntheticFace(yaw_deg_per_frame=1.0, expression_mm=0.5)

@@ -7,7 +7,7 @@ import numpy as np
 
 from fringescan.core.records import PointCloud
 from fringescan.core.rig import CameraModel, Rig
-from fringescan.core.temporal import SyntheticCamera, SyntheticFace, synthetic_frame
+from fringescan.sim.synthetic_face import SyntheticCamera, SyntheticFace, synthetic_frame
 
 SIZE = (160, 120)
 FOCAL_PX = 1200.0

@@ -1,6 +1,6 @@
 """`fringescan bench spacetime`: time per frame of the space-time fusion and its accuracy, beside pycpd.
 
-Scene: the synthetic moving face of ``fringescan.core.temporal`` (exact truth and true correspondences),
+Scene: the synthetic moving face of ``fringescan.sim.synthetic_face`` (exact truth and true correspondences),
 ray-cast on a ``--size`` stereo pair with the focal length chosen so that one frame holds about 150k
 dense points (both cameras together), read noise 0.15 mm along the rays.  Printed per frame: time per
 stage, registration RMS against the true correspondences, RMS distance to the true surface for the
@@ -99,8 +99,8 @@ def _synthetic(args: argparse.Namespace) -> None:
     from fringescan.core.cpd import CPDOptions, register, voxel_subsample
     from fringescan.core.records import PointCloud
     from fringescan.core.rig import CameraModel, Rig
-    from fringescan.core.temporal import (SyntheticCamera, SyntheticFace, normal_map, surface_distance,
-                                          synthetic_frame)
+    from fringescan.core.temporal import normal_map
+    from fringescan.sim.synthetic_face import SyntheticCamera, SyntheticFace, surface_distance, synthetic_frame
     from fringescan.spacetime import TemporalFuser
 
     w, h = (int(v) for v in args.size)
