@@ -372,7 +372,9 @@ def voxel_subsample(points: np.ndarray, count: int, seed: int = 0) -> np.ndarray
     if n <= count:
         return np.arange(n)
     rng = np.random.default_rng(seed)
-    order = rng.permutation(n)                 # random representative: first of each cell in this order
+    # random representative: first of each cell in this order; 30 candidates a cell on average are
+    # plenty (a cell left without one has odds of about e^-30) and keep the cell search cheap
+    order = rng.permutation(n)[:30 * count]
     p = points[order]
     span = np.ptp(p, axis=0)
     area = max(float(np.sort(span)[1:].prod()), 1e-9)     # a surface: two largest extents
