@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -89,26 +90,40 @@ class DisplacementField:
     def identity() -> "DisplacementField":
         return DisplacementField(np.eye(3), np.zeros(3), np.zeros((0, 3)), np.zeros((0, 3)), 1.0)
 
-    def __call__(self, points: np.ndarray, chunk: int = 32768) -> np.ndarray:
+    def __call__(self, points: np.ndarray) -> np.ndarray:
         """Move ``points`` ((N, 3) float, mm); returns (N, 3) float32 mm."""
         points = np.asarray(points)
         if points.ndim != 2 or points.shape[1] != 3:
             raise ValueError(f"points must be (N, 3), got {points.shape}")
         out = np.empty(points.shape, np.float32)
-        R = self.R.astype(np.float32)
-        t = self.t.astype(np.float32)
-        centres = self.centres.astype(np.float32)
-        coeffs = self.coeffs.astype(np.float32)
-        c2 = np.einsum("ij,ij->i", centres, centres)
-        inv = np.float32(-0.5 / self.beta_mm**2)
-        for s in range(0, len(points), chunk):
-            q = points[s:s + chunk].astype(np.float32) @ R.T + t
-            if len(centres):
-                d2 = np.einsum("ij,ij->i", q, q)[:, None] + c2[None, :] - 2.0 * (q @ centres.T)
-                np.maximum(d2, 0, out=d2)
-                q += np.exp(d2 * inv) @ coeffs
-            out[s:s + chunk] = q
-        return out
+        return _field_kernel(np.ascontiguousarray(points, np.float32), self.R.astype(np.float32),
+                             self.t.astype(np.float32), np.ascontiguousarray(self.centres, np.float32),
+                             np.ascontiguousarray(self.coeffs, np.float32), np.float32(-0.5 / self.beta_mm**2), out)
+
+
+@numba.njit(cache=True, parallel=True, fastmath=True, nogil=True)
+def _field_kernel(p, R, t, c, k, inv, out):
+    # q = R p + t, then q + sum_l exp(-|q - c_l|^2 / 2 beta^2) k_l, one pass per point (no (N, L) matrix)
+    n, L = p.shape[0], c.shape[0]
+    for i in numba.prange(n):
+        q0 = R[0, 0] * p[i, 0] + R[0, 1] * p[i, 1] + R[0, 2] * p[i, 2] + t[0]
+        q1 = R[1, 0] * p[i, 0] + R[1, 1] * p[i, 1] + R[1, 2] * p[i, 2] + t[1]
+        q2 = R[2, 0] * p[i, 0] + R[2, 1] * p[i, 1] + R[2, 2] * p[i, 2] + t[2]
+        a0 = np.float32(0.0)
+        a1 = np.float32(0.0)
+        a2 = np.float32(0.0)
+        for m in range(L):
+            d0 = q0 - c[m, 0]
+            d1 = q1 - c[m, 1]
+            d2 = q2 - c[m, 2]
+            g = np.exp((d0 * d0 + d1 * d1 + d2 * d2) * inv)
+            a0 += g * k[m, 0]
+            a1 += g * k[m, 1]
+            a2 += g * k[m, 2]
+        out[i, 0] = q0 + a0
+        out[i, 1] = q1 + a1
+        out[i, 2] = q2 + a2
+    return out
 
 
 @dataclass(frozen=True, eq=False)
