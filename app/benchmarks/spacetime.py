@@ -5,7 +5,9 @@ ray-cast on a ``--size`` stereo pair with the focal length chosen so that one fr
 dense points (both cameras together), read noise 0.15 mm along the rays.  Printed per frame: time per
 stage, registration RMS against the true correspondences, RMS distance to the true surface for the
 spatial input and the fused output.  Then the registration alone on one subsample, ours against pycpd
-(dense M x N matrix; only a few thousand points are feasible): time and error.
+(dense M x N matrix; only a few thousand points are feasible): time and error.  Last, the simulator's
+moving head and static head through the real spatial pipeline (as many points as it reconstructs at
+``--size``: about 420k at 1600x1200), scored against the simulator's truth.
 """
 from __future__ import annotations
 
