@@ -14,6 +14,7 @@ import numba
 import numpy as np
 
 from .fringes import Crossings
+from .selection import median, small_median
 
 # sample offsets across the fringe (local half-periods) and along it (rows) for the texture
 # descriptor: wide enough that smooth texture still tells a fringe from its neighbour one period away
@@ -103,59 +104,6 @@ def local_widths(c: Crossings, radius: int = 3) -> np.ndarray:
 
 
 @numba.njit(cache=True, nogil=True)
-def _select(buf, k, r):
-    # the r-th smallest of buf[:k] (Hoare's quickselect, in place)
-    lo, hi = 0, k - 1
-    while lo < hi:
-        pivot = buf[(lo + hi) // 2]
-        i, j = lo, hi
-        while i <= j:
-            while buf[i] < pivot:
-                i += 1
-            while buf[j] > pivot:
-                j -= 1
-            if i <= j:
-                buf[i], buf[j] = buf[j], buf[i]
-                i += 1
-                j -= 1
-        if r <= j:
-            hi = j
-        elif r >= i:
-            lo = i
-        else:
-            break
-    return buf[r]
-
-
-@numba.njit(cache=True, nogil=True)
-def _median(buf, k):
-    """Median of buf[:k] (k >= 1), reordering it: insertion sort when short, else quickselect."""
-    if k <= 16:
-        return _small_median(buf, k)
-    hi = _select(buf, k, k // 2)
-    if k % 2 == 1:
-        return hi
-    # the lower middle is the largest of the values quickselect left below k // 2
-    lo = buf[0]
-    for q in range(1, k // 2):
-        lo = max(lo, buf[q])
-    return 0.5 * (lo + hi)
-
-
-@numba.njit(cache=True, nogil=True)
-def _small_median(buf, k):
-    # insertion sort of the first k values (k is small): cheaper than np.median's copy and partition
-    for i in range(1, k):
-        v = buf[i]
-        j = i - 1
-        while j >= 0 and buf[j] > v:
-            buf[j + 1] = buf[j]
-            j -= 1
-        buf[j + 1] = v
-    return buf[k // 2] if k % 2 == 1 else 0.5 * (buf[k // 2 - 1] + buf[k // 2])
-
-
-@numba.njit(cache=True, nogil=True)
 def _widths_kernel(x, rs, radius, out):
     buf = np.empty(2 * radius + 2)
     for y in range(rs.size - 1):
@@ -167,7 +115,7 @@ def _widths_kernel(x, rs, radius, out):
             for b in range(lo, hi):
                 buf[k] = x[b + 1] - x[b]
                 k += 1
-            out[a] = _small_median(buf, k) if k > 0 else 0.0
+            out[a] = small_median(buf, k) if k > 0 else 0.0
     return out
 
 
@@ -569,7 +517,7 @@ def _curve_prior_kernel(order, labels, rows, disp, x, rr, min_votes, need, out):
                 if cnt >= min_votes:
                     for q in range(cnt):
                         buf[q] = mval[lo + q]
-                    out[a] = x[a] - _median(buf, cnt)
+                    out[a] = x[a] - median(buf, cnt)
         s = e
     return out
 
@@ -613,7 +561,7 @@ def _prior_kernel(x, rows, rs, disp, widths, rr, cw, min_votes, need, out):
                 b += 1
             yy = nxt[yy + 1]
         if cnt >= min_votes:
-            out[a] = x[a] - _median(buf, cnt)
+            out[a] = x[a] - median(buf, cnt)
     return out
 
 

@@ -12,6 +12,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
+from .selection import small_median
+
 
 # ----------------------------------------------------------------------------------------------------
 # camera grid geometry from an organised map
@@ -101,16 +103,8 @@ def _nanmedian_filter(img, radius, min_count, out):
             if k < min_count:
                 out[i, j] = np.nan
                 continue
-            # insertion sort in place: a window holds at most (2 radius + 1)^2 values, and np.sort would
-            # allocate a copy per pixel
-            for a in range(1, k):
-                v = buf[a]
-                b = a - 1
-                while b >= 0 and buf[b] > v:
-                    buf[b + 1] = buf[b]
-                    b -= 1
-                buf[b + 1] = v
-            out[i, j] = buf[k // 2] if k % 2 else 0.5 * (buf[k // 2 - 1] + buf[k // 2])
+            # in place: a window holds at most (2 radius + 1)^2 values, and np.sort would copy per pixel
+            out[i, j] = small_median(buf, k)
 
 
 def nanmedian_filter(img: np.ndarray, radius: int = 2, min_count: int = 5) -> np.ndarray:
