@@ -384,11 +384,3 @@ def warm_up_frame(rig: Rig, channels: int = 1, dtype=np.uint8) -> StereoFrame:
         trips[cam] = Triplet(*imgs)
     return StereoFrame(index=0, left=trips["left"], right=trips["right"])
 
-
-def warm_up(rig: Rig, channels: int = 1, dtype=np.uint8) -> float:
-    """Reconstruct :func:`warm_up_frame` once so that every numba kernel is compiled (or loaded from
-    its on-disk cache) before a live scan starts; returns the seconds it took.  ``channels`` and
-    ``dtype`` as the cameras deliver them (kernels compile once per image type)."""
-    t0 = time.perf_counter()
-    reconstruct_frame(rig, warm_up_frame(rig, channels, dtype))
-    return time.perf_counter() - t0
