@@ -404,7 +404,8 @@ def crossing_features(left: Crossings, right: Crossings, white_left: np.ndarray,
 def match_rows(left: Crossings, right: Crossings, white_left: np.ndarray, white_right: np.ndarray,
                options: MatchOptions | None = None, prior_x_right: np.ndarray | None = None,
                disparity_window_px: tuple[np.ndarray, np.ndarray] | None = None,
-               rows: np.ndarray | None = None, features: tuple | None = None) -> np.ndarray:
+               rows: np.ndarray | None = None, features: tuple | None = None,
+               gaps: tuple | None = None) -> np.ndarray:
     """Match left to right crossings, row by row.
 
     left, right : crossings of the two rectified views (same number of rows).
@@ -415,6 +416,7 @@ def match_rows(left: Crossings, right: Crossings, white_left: np.ndarray, white_
     rows : optional rows to match (default all); crossings of other rows stay unmatched.
     features : optional (left widths, left descriptors, right widths, right descriptors) computed
         once by :func:`crossing_features` (reused across passes).
+    gaps : optional (log_side_gaps(left), log_side_gaps(right)), likewise.
     Returns (N_left,) int64: index into ``right`` of each left crossing's match, -1 where unmatched.
     """
     o = options or MatchOptions()
@@ -433,8 +435,7 @@ def match_rows(left: Crossings, right: Crossings, white_left: np.ndarray, white_
         dlo = np.maximum(dlo, np.nan_to_num(np.asarray(disparity_window_px[0], np.float64), nan=-np.inf))
         dhi = np.minimum(dhi, np.nan_to_num(np.asarray(disparity_window_px[1], np.float64), nan=np.inf))
     rows = (np.arange(left.row_start.size - 1) if rows is None else np.asarray(rows, np.int64))
-    lgl, lgr = log_side_gaps(left)
-    rgl, rgr = log_side_gaps(right)
+    (lgl, lgr), (rgl, rgr) = gaps if gaps is not None else (log_side_gaps(left), log_side_gaps(right))
     # the same optimum two ways: over all n x m cells when most pairs are candidates (the full range),
     # over the candidate pairs alone when a window leaves a few per crossing (cost linear in them)
     dp = _dp_rows_sparse if disparity_window_px is not None else _dp_rows
@@ -608,11 +609,12 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
     coarse = np.arange(step // 2, h, step)
     # the wide descriptors serve the coarse rows only (unless the coarse pass fails and every row runs)
     feats = crossing_features(left, right, white_left, white_right, masks, rows=coarse)
+    gaps = (log_side_gaps(left), log_side_gaps(right))  # every pass below compares the same widths
     o1 = dataclasses.replace(o, texture_scale=o.coarse_texture_scale)
-    m1 = match_rows(left, right, white_left, white_right, o1, rows=coarse, features=feats)
+    m1 = match_rows(left, right, white_left, white_right, o1, rows=coarse, features=feats, gaps=gaps)
     if (m1 >= 0).sum() < 20:
         feats = crossing_features(left, right, white_left, white_right, masks, widths=(feats[0], feats[2]))
-        m1 = match_rows(left, right, white_left, white_right, o1, features=feats)
+        m1 = match_rows(left, right, white_left, white_right, o1, features=feats, gaps=gaps)
         return (m1, m1.copy()) if with_row_matches else m1
     # a long stretch of the fringe curve votes: a run of rows that slipped by a period together is
     # outvoted by the rest of the curve (the median of a smooth trend is its middle value)
@@ -634,13 +636,12 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
     near = crossing_features(left, right, white_left, white_right, masks, near=True, widths=(feats[0], feats[2]))
     o2 = dataclasses.replace(o, edge_skip_fraction=1.0)
     m2 = match_rows(left, right, white_left, white_right, o2, prior_x_right=prior, disparity_window_px=(lo, hi),
-                    features=near)
+                    features=near, gaps=gaps)
     if o.order_correction:
         m2, _ = correct_fringe_order(left, right, m2, white_left, white_right, labels,
                                      disparity_range_px=o.disparity_range_px, z_threshold=o.order_z_threshold,
                                      widths=feats[0], curve_order=order)
     row_matches = m2.copy()
-    gaps = (log_side_gaps(left), log_side_gaps(right))
     # the long-curve prior cannot follow a steep bump (a nose sticks out by several half-periods of
     # disparity from the rest of its fringe): grow the matches from close neighbours along the curve
     # (each pass recomputes the prior only near the matches the last one added: elsewhere it is unchanged)
