@@ -294,3 +294,20 @@ def synthetic_frame(face: SyntheticFace, cameras: dict[str, SyntheticCamera], in
         truth_ab[name] = ab
         outl[name] = om
     return SyntheticFrame(index, t, maps, truth_xyz, truth_ab, outl)
+
+
+def subsample_with_normals(frame: SyntheticFrame, count: int, seed: int = 0
+                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """About ``count`` points of both cameras' maps of ``frame``, one per voxel, with their normals and
+    material coordinates (the true correspondences): (points, normals, ab), float64."""
+    from fringescan.core.cpd import voxel_subsample
+    from fringescan.core.temporal import normal_map
+
+    pts, nrm, ab = [], [], []
+    for cam, m in frame.maps.items():
+        n = normal_map(m.xyz, m.valid)
+        ok = m.valid & np.all(np.isfinite(n), axis=2)
+        pts.append(m.xyz[ok]), nrm.append(n[ok]), ab.append(frame.truth_ab[cam][ok])
+    pts, nrm, ab = (np.concatenate(a).astype(np.float64) for a in (pts, nrm, ab))
+    sel = voxel_subsample(pts, count, seed=seed)
+    return pts[sel], nrm[sel], ab[sel]

@@ -5,8 +5,7 @@ import numpy as np
 import pytest
 
 from fringescan.core.cpd import CPDOptions, DisplacementField, farthest_point_sample, register, voxel_subsample
-from fringescan.core.temporal import normal_map
-from fringescan.sim.synthetic_face import SyntheticFace, synthetic_frame
+from fringescan.sim.synthetic_face import SyntheticFace, subsample_with_normals, synthetic_frame
 
 from test_spacetime_helpers import pair
 
@@ -17,15 +16,7 @@ def rms(d):
 
 def _sampled(face, cams, index, count, seed):
     """Voxel subsample of both cameras' maps of one frame: points, normals, material coordinates."""
-    fr = synthetic_frame(face, cams, index, noise_mm=0.1, seed=seed)
-    pts, nrm, ab = [], [], []
-    for cam, m in fr.maps.items():
-        n = normal_map(m.xyz, m.valid)
-        ok = m.valid & np.all(np.isfinite(n), axis=2)
-        pts.append(m.xyz[ok]), nrm.append(n[ok]), ab.append(fr.truth_ab[cam][ok])
-    pts, nrm, ab = (np.concatenate(a).astype(np.float64) for a in (pts, nrm, ab))
-    sel = voxel_subsample(pts, count, seed=seed)
-    return pts[sel], nrm[sel], ab[sel]
+    return subsample_with_normals(synthetic_frame(face, cams, index, noise_mm=0.1, seed=seed), count, seed)
 
 
 @pytest.mark.parametrize("yaw,shift,seed", [(1.5, (0.8, -0.3, 0.5), 0), (-2.5, (-1.0, 0.6, -1.5), 3)])

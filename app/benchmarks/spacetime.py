@@ -98,11 +98,11 @@ def _simulated(args: argparse.Namespace, scene: str) -> None:
 def _synthetic(args: argparse.Namespace) -> None:
     from types import SimpleNamespace
 
-    from fringescan.core.cpd import CPDOptions, register, voxel_subsample
+    from fringescan.core.cpd import CPDOptions, register
     from fringescan.core.records import PointCloud
     from fringescan.core.rig import CameraModel, Rig
-    from fringescan.core.temporal import normal_map
-    from fringescan.sim.synthetic_face import SyntheticCamera, SyntheticFace, surface_distance, synthetic_frame
+    from fringescan.sim.synthetic_face import (SyntheticCamera, SyntheticFace, subsample_with_normals,
+                                               surface_distance, synthetic_frame)
     from fringescan.spacetime import TemporalFuser
 
     w, h = (int(v) for v in args.size)
@@ -155,20 +155,11 @@ def _synthetic(args: argparse.Namespace) -> None:
           f"median {np.median(totals):.0f} ms, max {np.max(totals):.0f} ms")
 
     # --- registration alone, same subsample: ours vs pycpd ------------------------------------------
-    def sample(fr, count, seed):
-        P, N, AB = [], [], []
-        for cam, m in fr.maps.items():
-            n = normal_map(m.xyz, m.valid)
-            ok = m.valid & np.all(np.isfinite(n), axis=2)
-            P.append(m.xyz[ok]), N.append(n[ok]), AB.append(fr.truth_ab[cam][ok])
-        P, N, AB = (np.concatenate(a).astype(np.float64) for a in (P, N, AB))
-        sel = voxel_subsample(P, count, seed=seed)
-        return P[sel], N[sel], AB[sel]
 
     count = 1500
     a, b = synth[0], synth[1]
-    src, _, ab = sample(a, count, args.seed)
-    dst, nrm, _ = sample(b, count, args.seed + 1)
+    src, _, ab = subsample_with_normals(a, count, args.seed)
+    dst, nrm, _ = subsample_with_normals(b, count, args.seed + 1)
     true_disp = face.surface(ab[:, 0], ab[:, 1], b.t) - face.surface(ab[:, 0], ab[:, 1], a.t)
     want = src + true_disp
     print(f"registration of one {len(src)}-point subsample onto a {len(dst)}-point one "
