@@ -24,6 +24,15 @@ from .core.fringes import find_crossings, fringe_maps, sine_lut_from_response
 from .core.fusion import fuse_maps, left_right_consistent, remove_outliers
 from .core.localize import detect_face, finite_box, keep_rows, modulation_mask, region_from
 from .core.matching import MatchOptions, match_crossings
+from .core.projector import (
+    ProjectorModel,
+    ViewGeometry,
+    crossing_orders,
+    fit_projector_model,
+    projector_disparity,
+    right_only_pixels,
+    unoccluded,
+)
 from .core.records import DenseMaps, PointCloud, StereoFrame
 from .core.rectify import (
     Rectification,
@@ -51,6 +60,8 @@ class ReconstructionOptions:
     dense : bool, compute the intra-fringe dense maps (else the cloud is the sparse one).
     threads : 1 or 2; with 2 the left and right views' independent work runs side by side (one
         view on the calling thread, the other on a small shared pool thread).
+    single_view : also triangulate, against the projector's fringe planes, the pixels that only one
+        camera decodes (the other camera occluded, or too dark there).
     """
 
     depth_range_mm: tuple[float, float] = (150.0, 4000.0)
@@ -61,6 +72,7 @@ class ReconstructionOptions:
     lr_tolerance_px: float = 0.5
     dense: bool = True
     threads: int = 2
+    single_view: bool = True
     match: MatchOptions = field(default_factory=MatchOptions)
     dense_options: DenseOptions = field(default_factory=DenseOptions)
 
@@ -82,6 +94,7 @@ class FrameResult:
     maps : {"left", "right"}: DenseMaps on each camera's rectified grid (see ``rectification``).
     sparse : (N, 3) float32 mm, triangulated matched change-overs.
     axis : estimated projector axis, or None when too few fringe planes were found.
+    projector : the fringe planes' pencil (rectified left frame), or None (no axis, or too few planes).
     rectification : the rectifying transforms (maps, projection matrices) of this rig.
     timings_ms : per-stage wall time.  warnings : what went wrong, in words.
     disparity : {"left", "right"}: (H, W) float64 cleaned disparity ``x_left - x_right``, px.
@@ -96,6 +109,8 @@ class FrameResult:
     warnings: list[str]
     rectification: Rectification | None = None
     disparity: dict[str, np.ndarray] = field(default_factory=dict)
+    projector: ProjectorModel | None = None
+    single_view_points: int = 0
 
     @property
     def dense_to_sparse_ratio(self) -> float:
@@ -296,6 +311,24 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     if axis is None:
         warnings.append(f"frame {frame.index}: projector axis not estimated (too few fringe planes)")
     clock.lap("axis")
+    # --- the projector's fringe planes, and every change-over's fringe order (counted along the rows
+    # from the matched ones, so those only one camera sees have one too)
+    projector, orders = None, {}
+    if axis is not None and o.single_view and o.dense:
+        sparse_rect = rect.to_rect(sparse_all)
+        projector = fit_projector_model(rect.R1 @ axis.direction, rect.R1 @ axis.point,
+                                        np.where((row_match >= 0)[:, None], sparse_rect, np.nan), cross["left"])
+        if projector is not None:
+            pts_r = np.full((len(cross["right"]), 3), np.nan)
+            pts_r[match[ok]] = sparse_rect[ok]
+            views_geo = {c: ViewGeometry(0.0 if c == "left" else B, B, f, rect.cx_left if c == "left" else rect.cx_right,
+                                         rect.cy, off) for c in ("left", "right")}
+            pts = {"left": sparse_rect, "right": pts_r}
+            labels_of = {"left": lambda: labels, "right": lambda: link_fringe_curves(
+                cross["right"].x, cross["right"].polarity, cross["right"].row_start)}
+            orders = per_view(lambda c: crossing_orders(projector, pts[c], cross[c], fms[c].modulation, views_geo[c],
+                                                        labels_of[c]()))
+    clock.lap("projector")
     if not o.dense:
         cols = np.full((len(sparse), 3), 255, np.uint8)
         clock.ms["total"] = sum(clock.ms.values())
@@ -306,6 +339,11 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     do = o.dense_options
     ph = per_view(lambda c: half_period_phase(fms[c].sine, cross[c], do, fms[c].modulation, o.min_modulation))
     clock.lap("dense_phase")
+    single = {}
+    if orders:
+        single = per_view(lambda c: projector_disparity(projector, ph[c], orders[c], fms[c].modulation,
+                                                        o.min_modulation, views_geo[c], o.depth_range_mm))
+        clock.lap("single_view")
     inv = np.full(len(cross["right"]), -1, np.int64)
     inv[match[ok]] = np.flatnonzero(ok)
     def dense_match(a: str, b: str, match_ab: np.ndarray):
@@ -316,18 +354,33 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
                                                          lambda: dense_match("right", "left", inv))
     clock.lap("dense_match")
     # the dense maps only live inside the matched rows and columns: work on that crop
-    y0, y1, x0, x1 = _crop([box_l, box_r], xr_of_l.shape, pad=2)
+    boxes = [box_l, box_r] + [finite_box(single[c]) for c in single]
+    y0, y1, x0, x1 = _crop(boxes, xr_of_l.shape, pad=2)
     xs = np.arange(x0, x1, dtype=np.float64)[None, :]
     sl = (slice(y0, y1), slice(x0, x1))
-    # a pixel on a jump stays only where it continues the kept surface (not the rim of a dropped island)
-    disp_l, disp_r = _both(
-        nt, lambda: smooth_disparity(remove_outliers(xs - xr_of_l[sl], attach_px=do.edge_px), w_l[sl],
-                                     do.smooth_radius_px, do.edge_px, do.smooth_order),
-        lambda: smooth_disparity(remove_outliers(xl_of_r[sl] - xs, attach_px=do.edge_px), w_r[sl],
-                                 do.smooth_radius_px, do.edge_px, do.smooth_order))
+    raw = {"left": xs - xr_of_l[sl], "right": xl_of_r[sl] - xs}
+    wgt = {"left": w_l[sl], "right": w_r[sl]}
+    only = {}
+    for c in single:
+        # where the stereo match found nothing, the camera-projector depth (weighed as one view's phase)
+        sv = single[c][sl]
+        only[c] = np.isnan(raw[c]) & np.isfinite(sv)
+        raw[c] = np.where(only[c], sv, raw[c])
+        wgt[c] = np.where(only[c], ph[c].weight[sl], wgt[c])
+
+    def smoothed(c: str) -> np.ndarray:
+        # a pixel on a jump stays only where it continues the kept surface (not the rim of a dropped island)
+        return smooth_disparity(remove_outliers(raw[c], attach_px=do.edge_px), wgt[c], do.smooth_radius_px,
+                                do.edge_px, do.smooth_order)
+
+    disp_l, disp_r = _both(nt, lambda: smoothed("left"), lambda: smoothed("right"))
     clock.lap("dense_smooth")
-    # each view must confirm the other's disparity (crop offsets cancel: both share x0)
+    # each view must confirm the other's disparity (crop offsets cancel: both share x0); a single-view
+    # pixel needs only not to be contradicted (the other camera may not see it)
     ok_l, ok_r = left_right_consistent(disp_l, disp_r, o.lr_tolerance_px)
+    if only:
+        ok_l |= unoccluded(disp_l, only["left"], disp_r, -1.0, o.lr_tolerance_px)
+        ok_r |= unoccluded(disp_r, only["right"], disp_l, 1.0, o.lr_tolerance_px)
     disp_l[~ok_l] = np.nan
     disp_r[~ok_r] = np.nan
     clock.lap("fusion")
@@ -344,7 +397,23 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     disparity = {c: dense[c][1] for c in dense}
     clock.lap("dense_triangulate")
     disp_l = disparity["left"]
-    cloud = fuse_maps(maps, disp_l)
+    if only:
+        # a single-view left pixel is not averaged with the right map: at its partner column the
+        # right camera sees another surface (the one occluding it) or nothing
+        pair = disp_l.copy()
+        pair[sl][only["left"]] = np.nan
+        cloud = fuse_maps(maps, pair)
+    else:
+        cloud = fuse_maps(maps, disp_l)
+    n_single = int(sum(np.count_nonzero(only[c] & (ok_l if c == "left" else ok_r)) for c in only))
+    if only:
+        # what the right camera alone saw is on no left pixel: append it
+        extra = right_only_pixels(maps["right"].valid, disparity["right"], maps["left"].valid)
+        if extra.size:
+            R_ = maps["right"]
+            cloud = PointCloud(np.concatenate([cloud.points, R_.xyz.reshape(-1, 3)[extra]]),
+                               np.concatenate([cloud.colors, R_.texture.reshape(-1, 3)[extra]]),
+                               np.concatenate([cloud.source, np.ones(extra.size, np.uint8)]))
     # the sparse cloud keeps the change-overs the dense map confirms (a wrong match there is an
     # isolated slip that the dense cleaning removed)
     xi = np.clip(np.rint(cross["left"].x).astype(np.int64), 0, w - 1)
@@ -355,7 +424,7 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     clock.lap("fusion")
     clock.ms["total"] = sum(clock.ms.values())
     return FrameResult(frame.index, cloud, maps, sparse, axis, clock.ms, warnings, rect,
-                       {"left": disp_l, "right": disparity["right"]})
+                       {"left": disp_l, "right": disparity["right"]}, projector, n_single)
 
 
 def warm_up_frame(rig: Rig, channels: int = 1, dtype=np.uint8) -> StereoFrame:

@@ -125,7 +125,10 @@ def _camera_rays(cam: CameraModel, R_cw: np.ndarray, C: np.ndarray, ss: int):
 
 def render(ar: AnalyticRig, surface, seed=0, noise=1.5, ss=2, gain=190.0, ambient=12.0, gamma=None,
            blur_px=0.0, albedo=None) -> StereoFrame:
-    """Render one stereo frame of an analytic surface lit by the fringe projector."""
+    """Render one stereo frame of an analytic surface lit by the fringe projector.
+
+    A surface with a ``shadowed(X, centre)`` method casts shadows: points it returns True for are not lit.
+    """
     rng = np.random.default_rng(seed)
     rig = ar.rig
     out = {}
@@ -144,6 +147,8 @@ def render(ar: AnalyticRig, surface, seed=0, noise=1.5, ss=2, gain=190.0, ambien
         lit = (Xp[..., 2] > 0) & (u >= -0.5) & (u < ar.proj_size[0] - 0.5) & (v >= -0.5) \
             & (v < ar.proj_size[1] - 0.5) & (cosl > 0) & (cosv > 0)
         lit = np.nan_to_num(lit, nan=0).astype(bool)
+        if hasattr(surface, "shadowed"):
+            lit &= ~surface.shadowed(X, Cp)
         A = np.where(lit, gain * np.clip(cosl, 0, 1) * (700.0 / np.nan_to_num(dist, nan=1e9)) ** 2, 0.0)
         if albedo is not None:
             A = A * albedo(X)

@@ -1,0 +1,594 @@
+"""The projector as a pencil of fringe planes, and depth from one camera and the projector.
+
+With vertical fringes every change-over lies on a plane through the projector's vertical axis
+(section 3 of the paper).  Once the axis is known, the angle of a point about it says which projector
+column lit it; a pinhole projector makes the fringe order a 1-D projective function of that angle,
+so the matched change-overs pin down the whole pencil (METHOD.md: "the fringe planes also pin down
+the projector's horizontal geometry").  Then a pixel that only one camera sees still has a depth: its
+fringe order (counted along its row from a matched change-over, or carried along its fringe curve)
+plus its phase give a plane, and its camera ray meets that plane (section 4, per camera).
+
+Orders ``q`` count half-periods: integer on the change-overs, even on rising ones, growing with
+the image column.
+All geometry here is in the caller's frame (the reconstruction uses the rectified left frame).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from .dense import HalfPeriodPhase
+from .fringes import Crossings
+
+
+@dataclass(frozen=True, eq=False)
+class ProjectorModel:
+    """The fringe planes of a projector with vertical fringes, one frame, mm.
+
+    direction, point : the projector's vertical axis.  e1, e2 : unit vectors orthogonal to it; a
+        point's angle about the axis is ``atan2((X - point) . e2, (X - point) . e1)`` (e1 points to
+        the subject, so the angles are small).
+    coeffs : (4,) the fringe order of an angle, ``q = (c0 cos + c1 sin) / (c2 cos + c3 sin)``.
+    order_rms : RMS of the matched change-overs' orders about their integers (half-periods).
+    n_fringes : distinct fringe planes the fit rests on; q_range : (lowest, highest) of their orders.
+    """
+
+    direction: np.ndarray
+    point: np.ndarray
+    e1: np.ndarray
+    e2: np.ndarray
+    coeffs: np.ndarray
+    order_rms: float
+    n_fringes: int
+    q_range: tuple[int, int]
+
+    def angles(self, points: np.ndarray) -> np.ndarray:
+        """(N,) angle about the axis of (N, 3) points, rad (NaN rows give NaN)."""
+        v = np.asarray(points, np.float64) - self.point
+        return np.arctan2(v @ self.e2, v @ self.e1)
+
+    def order(self, points: np.ndarray) -> np.ndarray:
+        """(N,) fractional fringe order of (N, 3) points (half-periods)."""
+        return _order_of_angle(self.angles(points), self.coeffs)
+
+    def plane(self, q: float) -> tuple[np.ndarray, float]:
+        """The plane of fractional order ``q``: (unit normal, offset), ``normal . X = offset``."""
+        n = _plane_normal(float(q), self.coeffs, self.direction, self.e1, self.e2)
+        return n, float(n @ self.point)
+
+
+def _order_of_angle(theta, c):
+    co, si = np.cos(theta), np.sin(theta)
+    return (c[0] * co + c[1] * si) / (c[2] * co + c[3] * si)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _plane_normal(q, c, d, e1, e2):
+    # q (c2 cos + c3 sin) = c0 cos + c1 sin  ->  cos (q c2 - c0) + sin (q c3 - c1) = 0
+    a, b = q * c[2] - c[0], q * c[3] - c[1]
+    t = np.arctan2(-a, b)  # one of the two solutions; the small one is wanted
+    if t > 0.5 * np.pi:
+        t -= np.pi
+    elif t < -0.5 * np.pi:
+        t += np.pi
+    r = np.cos(t) * e1 + np.sin(t) * e2
+    n = np.empty(3)
+    n[0] = d[1] * r[2] - d[2] * r[1]
+    n[1] = d[2] * r[0] - d[0] * r[2]
+    n[2] = d[0] * r[1] - d[1] * r[0]
+    return n / np.sqrt(n[0] ** 2 + n[1] ** 2 + n[2] ** 2)
+
+
+def _fit_map(theta: np.ndarray, q: np.ndarray, w: np.ndarray) -> np.ndarray:
+    # q (c2 cos + c3 sin) - c0 cos - c1 sin = 0 in the least-squares sense, |c| = 1
+    co, si = np.cos(theta), np.sin(theta)
+    A = np.stack([-co, -si, q * co, q * si], axis=1) * np.sqrt(w)[:, None]
+    return np.linalg.svd(A, full_matrices=False)[2][-1]
+
+
+def fit_projector_model(direction: np.ndarray, point: np.ndarray, points: np.ndarray, crossings: Crossings,
+                        min_cluster: int = 8, max_refine_points: int = 3000,
+                        max_order_rms: float = 0.06, min_inliers: float = 0.9) -> ProjectorModel | None:
+    """The pencil of fringe planes from the axis and the triangulated change-overs.
+
+    direction, point : the projector axis (same frame as ``points``).
+    points : (N, 3) one 3-D point per crossing of ``crossings`` (NaN where unmatched).
+    A fringe plane is a cluster of angles about the axis (its points lie within a fraction of a
+    milliradian, the fringes several apart); clusters are ranked by their spacing and polarity, and
+    the projective map from angle to order fitted to them; then the axis and the map are refined
+    together on (up to ``max_refine_points``) points.  None when fewer than 5 planes cluster, or when
+    the points' orders scatter about their integers by more than ``max_order_rms`` half-periods RMS
+    or fewer than ``min_inliers`` of them lie within 0.3 of one.
+    """
+    d = np.asarray(direction, np.float64)
+    d = d / np.linalg.norm(d)
+    P = np.asarray(point, np.float64)
+    pts = np.asarray(points, np.float64)
+    if pts.shape != (len(crossings), 3):
+        raise ValueError(f"points must be ({len(crossings)}, 3), one per crossing, got {pts.shape}")
+    fin = np.isfinite(pts).all(axis=1)
+    if fin.sum() < 5 * min_cluster:
+        return None
+    c = pts[fin].mean(axis=0) - P
+    e1 = c - (c @ d) * d
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(d, e1)
+    v = pts - P
+    with np.errstate(invalid="ignore"):
+        theta = np.arctan2(v @ e2, v @ e1)
+    # the fringe spacing and its direction along the rows, from row neighbours of opposite polarity
+    rows = crossings.rows
+    nb = fin[:-1] & fin[1:] & (rows[:-1] == rows[1:]) & (crossings.polarity[:-1] != crossings.polarity[1:])
+    dth = np.diff(theta)[nb]
+    if dth.size < 20:
+        return None
+    step = float(np.median(np.abs(dth)))
+    grows = 1.0 if np.median(dth) > 0 else -1.0  # the angle grows with the column (orders always do)
+    if not step > 0:
+        return None
+    # clusters of angle: one per fringe plane
+    idx = np.flatnonzero(fin)
+    order = idx[np.argsort(theta[idx], kind="stable")]
+    th = theta[order]
+    cut = np.flatnonzero(np.diff(th) > 0.35 * step) + 1
+    bounds = np.r_[0, cut, th.size]
+    pol = crossings.polarity[order].astype(np.float64)
+    start = bounds[:-1]
+    n_in = np.diff(bounds).astype(np.float64)
+    pol_sum = np.add.reduceat(pol, start)
+    mean = np.add.reduceat(th, start) / n_in
+    # a fringe plane: enough points, all of one polarity (else two fringes or strays)
+    good = (n_in >= min_cluster) & (np.abs(pol_sum) >= 0.8 * n_in)
+    if good.sum() < 5:
+        return None
+    centre, count, parity = mean[good], n_in[good], np.where(pol_sum[good] > 0, 0, 1)
+    # ranks: successive clusters are a whole number of half-periods apart, of the right parity
+    q = np.zeros(len(centre))
+    q[0] = parity[0]
+    for k in range(1, len(centre)):
+        gap = (centre[k] - centre[k - 1]) / step
+        n = max(1, int(round(gap)))
+        if (n + parity[k] - parity[k - 1]) % 2:
+            n = n + 1 if gap > n else max(1, n - 1)
+            if (n + parity[k] - parity[k - 1]) % 2:
+                n += 1
+        q[k] = q[k - 1] + grows * n
+    # the map, then ranks again from it (the spacing changes across the field), then the map again
+    coeffs = _fit_map(centre, q, count)
+    for _ in range(2):
+        pred = _order_of_angle(centre, coeffs)
+        ref = int(np.argmax(count))
+        rel = np.rint(pred - pred[ref])
+        q_new = q[ref] + rel
+        bad = (np.abs((q_new - parity) % 2) > 0.5)  # parity contradicts the polarity: a spurious cluster
+        keep = ~bad & (np.abs(pred - pred[ref] - rel) < 0.3)
+        if keep.sum() < 5:
+            return None
+        centre, count, parity, q = centre[keep], count[keep], parity[keep], q_new[keep]
+        coeffs = _fit_map(centre, q, count)
+    # the pencil on the points themselves: axis and map refined together, every point on its plane
+    pred = _order_of_angle(theta[fin], coeffs)
+    q_int = np.rint(pred)
+    near = np.abs(pred - q_int) < 0.25
+    sel = np.flatnonzero(near)
+    if sel.size > max_refine_points:
+        sel = sel[np.linspace(0, sel.size - 1, max_refine_points).astype(np.int64)]
+    d, P, e1, e2, coeffs = _refine(d, P, coeffs, e1, pts[fin][sel], q_int[sel])
+    v = pts[fin] - P
+    pred = _order_of_angle(np.arctan2(v @ e2, v @ e1), coeffs)
+    res = pred - np.rint(pred)
+    ok = np.abs(res) < 0.3
+    rms = float(np.sqrt(np.mean(res[ok] ** 2))) if ok.any() else 1.0
+    # a pencil that does not hold the matched change-overs on their planes is not the projector (an
+    # axis from curves that are nearly straight lines, a scene of two surfaces): none rather than wrong
+    if rms > max_order_rms or ok.mean() < min_inliers:
+        return None
+    return ProjectorModel(direction=d, point=P, e1=e1, e2=e2, coeffs=coeffs, order_rms=rms,
+                          n_fringes=int(len(centre)), q_range=(int(q.min()), int(q.max())))
+
+
+def _pencil(params, d0, u, w, P0, c1_ref):
+    d = d0 + params[0] * u + params[1] * w
+    d /= np.linalg.norm(d)
+    P = P0 + params[2] * u + params[3] * w
+    e1 = c1_ref - (c1_ref @ d) * d
+    e1 /= np.linalg.norm(e1)
+    return d, P, e1, np.cross(d, e1), np.array([params[4], params[5], 1.0, params[6]])
+
+
+def _refine(d0, P0, coeffs, e1_0, pts, q, iterations=8):
+    """Gauss-Newton on (axis direction 2, axis point 2, map 3): each point's order about its integer.
+    The axis from the plane fits alone is off by a milliradian on a flat subject (its fringe planes
+    span a narrow fan); fitted jointly, the planes beyond the matched region come out right too."""
+    u = np.cross(d0, e1_0)
+    w = np.cross(d0, u)
+    c = coeffs / coeffs[2]  # the map's denominator is about c2 (e1 points at the subject)
+    params = np.array([0.0, 0.0, 0.0, 0.0, c[0], c[1], c[3]])
+    scale = np.array([1e-4, 1e-4, 0.05, 0.05, 1e-3 * max(1.0, abs(c[0])), 1e-3 * max(1.0, abs(c[1])), 1e-4])
+
+    def residual(p):
+        d, P, e1, e2, cc = _pencil(p, d0, u, w, P0, e1_0)
+        v = pts - P
+        return _order_of_angle(np.arctan2(v @ e2, v @ e1), cc) - q
+
+    r = residual(params)
+    cost = float(r @ r)
+    for _ in range(iterations):
+        J = np.empty((r.size, params.size))
+        for k in range(params.size):
+            dp = np.zeros(params.size)
+            dp[k] = scale[k]
+            J[:, k] = (residual(params + dp) - r) / scale[k]
+        step, *_ = np.linalg.lstsq(J, -r, rcond=None)
+        trial = params + step
+        r_new = residual(trial)
+        c_new = float(r_new @ r_new)
+        if not np.isfinite(c_new) or c_new >= cost:
+            break
+        params, r, done = trial, r_new, cost - c_new < 1e-9 * cost
+        cost = c_new
+        if done:
+            break
+    return _pencil(params, d0, u, w, P0, e1_0)
+
+
+@dataclass(frozen=True)
+class ViewGeometry:
+    """A rectified camera of the stereo pair, in the rectified left frame (mm, px).
+
+    camera_x_mm : its centre is (camera_x_mm, 0, 0) (0 for the left camera, the baseline for the right).
+    baseline_mm, focal_px : of the rectified pair.  cx, cy : its principal point.
+    cx_offset : ``cx_left - cx_right`` (a disparity ``x_left - x_right`` is ``f B / z + cx_offset``).
+    """
+
+    camera_x_mm: float
+    baseline_mm: float
+    focal_px: float
+    cx: float
+    cy: float
+    cx_offset: float
+
+    def args(self) -> tuple[float, ...]:
+        return (float(self.camera_x_mm), float(self.baseline_mm), float(self.focal_px), float(self.cx),
+                float(self.cy), float(self.cx_offset))
+
+
+def _normal_table(model: ProjectorModel, q_lo: int, q_hi: int) -> np.ndarray:
+    """(q_hi - q_lo + 1, 3) unit normals of the integer orders q_lo..q_hi (a few hundred)."""
+    return np.array([_plane_normal(float(k), model.coeffs, model.direction, model.e1, model.e2)
+                     for k in range(q_lo, q_hi + 1)])
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _plane_disparity(n0, n1, n2, x, y, P, cam_x, B, f, cx, cy, off):
+    # the camera ray (cam_x, 0, 0) + z ((x - cx) / f, (y - cy) / f, 1) meets n . X = n . P at depth z
+    den = n0 * (x - cx) / f + n1 * (y - cy) / f + n2
+    if abs(den) < 1e-12:
+        return np.nan
+    z = (n0 * (P[0] - cam_x) + n1 * P[1] + n2 * P[2]) / den
+    if not z > 0:
+        return np.nan
+    return f * B / z + off
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _order_disparity(q, x, y, normals, q_lo, P, cam_x, B, f, cx, cy, off):
+    k = int(q) - q_lo
+    if k < 0 or k >= normals.shape[0]:
+        return np.nan
+    return _plane_disparity(normals[k, 0], normals[k, 1], normals[k, 2], x, y, P, cam_x, B, f, cx, cy, off)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _next_ok(x, pol, a, b, prev_gap, gap_factor, med, ratio, mod, y, dip):
+    # crossings a -> b (neighbours on a row) close one half-period: opposite polarity, a gap like the
+    # row's and like the step before (a fringe compressed on a steep side skips crossings, and a gap
+    # of three half-periods there is still shorter than the row's median)
+    g = abs(x[b] - x[a])
+    if pol[a] == pol[b] or g < 1.0 or g > gap_factor * med:
+        return False
+    if prev_gap > 0 and (g > ratio * prev_gap or g * ratio < prev_gap):
+        return False
+    # no dip of the modulation between them: an edge in the projector's view (a shadow, a jump in
+    # depth) blurs the fringes there, and fringes hidden behind it would make the count wrong
+    lo, hi = np.inf, 0.0
+    w = mod.shape[1]
+    for p in range(max(0, int(np.floor(min(x[a], x[b])))), min(w, int(np.ceil(max(x[a], x[b]))) + 1)):
+        m = mod[y, p]
+        lo = min(lo, m)
+        hi = max(hi, m)
+    return not lo < dip * hi
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _count_pass(q, out, x, pol, a0, n, step, y, med, gap_factor, ratio, max_steps, mod, dip, max_bend,
+                normals, q_lo, P, cam_x, B, f, cx, cy, off):
+    # one direction along a row (step +1: rising columns, -1: falling).  A crossing of unknown order
+    # takes the next order when it closes a half-period with the last one and the depth it implies
+    # continues the last two crossings' slope (a wrong count bends it by a fringe or more)
+    k = 0 if step > 0 else n - 1
+    chain = 0  # crossings in the current run (known or counted), up to the last one
+    steps = 0
+    kp = -1
+    kpp = -1
+    for _ in range(n):
+        a = a0 + k
+        if np.isfinite(q[a]):
+            if chain > 0 and kp >= 0 and abs(k - kp) == 1:
+                chain += 1
+            else:
+                chain = 1
+            steps = 0
+            out[k] = q[a]
+            kpp, kp = kp, k
+        elif chain >= 2 and steps < max_steps and abs(k - kp) == 1:
+            ap, app = a0 + kp, a0 + kpp
+            prev_gap = abs(x[ap] - x[app])
+            ok = _next_ok(x, pol, ap, a, prev_gap, gap_factor, med, ratio, mod, y, dip)
+            qn = out[kp] + step
+            if ok:
+                dn = _order_disparity(qn, x[a], y, normals, q_lo, P, cam_x, B, f, cx, cy, off)
+                dp = _order_disparity(out[kp], x[ap], y, normals, q_lo, P, cam_x, B, f, cx, cy, off)
+                dpp = _order_disparity(out[kpp], x[app], y, normals, q_lo, P, cam_x, B, f, cx, cy, off)
+                pred = dp + (dp - dpp) * (x[a] - x[ap]) / (x[ap] - x[app])
+                ok = abs(dn - pred) <= max_bend * abs(x[a] - x[ap])  # NaN fails
+            if ok:
+                out[k] = qn
+                steps += 1
+                chain += 1
+                kpp, kp = kp, k
+            else:
+                chain = 0
+        else:
+            chain = 0
+        k += step
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _propagate_kernel(q, x, pol, rs, gap_factor, ratio, max_steps, mod, dip, max_bend, normals, q_lo, P, cam_x, B,
+                      f, cx, cy, off):
+    # both directions must agree where both count
+    h = rs.size - 1
+    for y in range(h):
+        a0, a1 = rs[y], rs[y + 1]
+        n = a1 - a0
+        if n < 3:
+            continue
+        gaps = np.empty(n - 1)
+        for a in range(a0, a1 - 1):
+            gaps[a - a0] = x[a + 1] - x[a]
+        med = np.median(gaps)
+        fwd = np.full(n, np.nan)
+        bwd = np.full(n, np.nan)
+        _count_pass(q, fwd, x, pol, a0, n, 1, y, med, gap_factor, ratio, max_steps, mod, dip, max_bend,
+                    normals, q_lo, P, cam_x, B, f, cx, cy, off)
+        _count_pass(q, bwd, x, pol, a0, n, -1, y, med, gap_factor, ratio, max_steps, mod, dip, max_bend,
+                    normals, q_lo, P, cam_x, B, f, cx, cy, off)
+        for k in range(n):
+            a = a0 + k
+            if np.isfinite(q[a]):
+                continue
+            fv, bv = fwd[k], bwd[k]
+            if np.isfinite(fv) and np.isfinite(bv):
+                q[a] = fv if fv == bv else np.nan
+            elif np.isfinite(fv):
+                q[a] = fv
+            elif np.isfinite(bv):
+                q[a] = bv
+    return q
+
+
+def crossing_orders(model: ProjectorModel, points: np.ndarray, crossings: Crossings, modulation: np.ndarray,
+                    view: ViewGeometry, labels: np.ndarray | None = None, max_gap_factor: float = 2.5,
+                    max_residual: float = 0.1, max_gap_ratio: float = 1.6, max_steps: int = 16,
+                    min_dip: float = 0.5, max_bend: float = 0.5) -> np.ndarray:
+    """The fringe order of every change-over of one view, NaN where it cannot be told.
+
+    points : (N, 3) triangulated change-overs (NaN where unmatched), the model's frame.
+    modulation : (H, W) the view's fringe modulation (rectified grid of the crossings).
+    view : the view's rectified camera (the depth a count implies is checked).
+    A matched change-over takes the integer nearest its order when it is within ``max_residual``, of
+    its polarity's parity, and a row neighbour's order is one off it (else it may be a wrong match,
+    and is known no better than an unmatched one).
+    The others count half-periods along their row from two known ones (at most ``max_steps``; each gap
+    within ``max_gap_ratio`` of the one before; the modulation between them nowhere under ``min_dip``
+    of its highest there; the disparity's slope along the row changing by at most ``max_bend`` px per
+    px), then take the order their fringe curve (``labels``, optional) agrees on, then count again.
+    """
+    pts = np.asarray(points, np.float64)
+    if pts.shape != (len(crossings), 3):
+        raise ValueError(f"points must be ({len(crossings)}, 3), one per crossing, got {pts.shape}")
+    with np.errstate(invalid="ignore"):
+        pred = model.order(pts)
+        qi = np.rint(pred)
+        parity = np.where(crossings.polarity > 0, 0, 1)
+        ok = (np.abs(pred - qi) <= max_residual) & (np.abs(qi - parity) % 2 == 0)
+    q = np.where(ok, qi, np.nan)
+    # and one of its row neighbours agrees (a stray match rarely lands on an order by chance twice)
+    same_row = crossings.rows
+    nb = np.zeros(len(q), bool)
+    with np.errstate(invalid="ignore"):
+        step = (q[1:] - q[:-1] == 1) & (same_row[1:] == same_row[:-1])
+    nb[1:] |= step
+    nb[:-1] |= step
+    q[~nb] = np.nan
+    fin = q[np.isfinite(q)]
+    if fin.size == 0:
+        return q
+    q_lo = int(fin.min()) - max_steps - 1
+    normals = _normal_table(model, q_lo, int(fin.max()) + max_steps + 1)
+    args = (np.asarray(crossings.x, np.float64), np.asarray(crossings.polarity, np.int8),
+            np.asarray(crossings.row_start, np.int64), float(max_gap_factor), float(max_gap_ratio),
+            int(max_steps), np.ascontiguousarray(modulation, np.float32), float(min_dip), float(max_bend),
+            normals, q_lo, np.asarray(model.point, np.float64), *view.args())
+    q = _propagate_kernel(q, *args)
+    if labels is not None and len(labels) == len(q):
+        known = np.isfinite(q)
+        lab = np.asarray(labels, np.int64)
+        if known.any():
+            # a curve takes an order only where all its known members agree
+            ul, inv = np.unique(lab, return_inverse=True)
+            lo = np.full(ul.size, np.inf)
+            hi = np.full(ul.size, -np.inf)
+            np.minimum.at(lo, inv[known], q[known])
+            np.maximum.at(hi, inv[known], q[known])
+            agree = np.isfinite(lo) & (lo == hi)
+            fill = ~known & agree[inv]
+            q[fill] = lo[inv[fill]]
+            q = _propagate_kernel(q, *args)
+    return q
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _disparity_kernel(psi, seg, side, q_cross, mod, min_mod, q_lo, normals, P, cam_x, B, f, cx, cy, off, z_lo, z_hi,
+                      out):
+    h, w = psi.shape
+    nq = normals.shape[0]
+    d_lo = f * B / z_hi + off
+    d_hi = f * B / z_lo + off
+    for y in range(h):
+        for x in range(w):
+            a = seg[y, x]
+            # closed half-periods only: an open flank's phase (a quarter fringe guessed from the arcsin
+            # alone) errs by tenths of a millimetre against the projector's short baseline
+            if a < 0 or mod[y, x] < min_mod or side[y, x] != 0:
+                continue
+            q0 = q_cross[a]
+            p = psi[y, x]
+            if not (np.isfinite(q0) and np.isfinite(p)):
+                continue
+            # it must end on the next order (else it spans an edge or a dark gap)
+            if a + 1 >= q_cross.size or q_cross[a + 1] != q0 + 1.0:
+                continue
+            k = int(q0) - q_lo
+            if k < 0 or k + 1 >= nq:
+                continue
+            # the plane between two fringe planes: their normals blended (the angle between them is
+            # milliradians, so this is the plane at that fraction of the angle to 1e-8 rad)
+            t = p / np.pi
+            d = _plane_disparity(normals[k, 0] + t * (normals[k + 1, 0] - normals[k, 0]),
+                                 normals[k, 1] + t * (normals[k + 1, 1] - normals[k, 1]),
+                                 normals[k, 2] + t * (normals[k + 1, 2] - normals[k, 2]),
+                                 float(x), float(y), P, cam_x, B, f, cx, cy, off)
+            if d_lo < d < d_hi:
+                out[y, x] = d
+    return out
+
+
+def projector_disparity(model: ProjectorModel, phase: HalfPeriodPhase, orders: np.ndarray, modulation: np.ndarray,
+                        min_modulation: float, view: ViewGeometry, depth_range_mm: tuple[float, float]) -> np.ndarray:
+    """Depth from one rectified camera and the projector, as the stereo disparity it stands for.
+
+    model : the projector in the rectified left frame.  phase : the view's half-period phase, on its
+    rectified grid.  orders : (N,) its crossings' orders (:func:`crossing_orders`).  modulation : (H, W)
+    the view's fringe modulation; pixels under ``min_modulation`` are not triangulated.
+    view : the view's rectified camera.
+    Returns (H, W) float64 ``x_left - x_right`` px, NaN where the pixel has no closed half-period
+    between two known orders, or a depth outside ``depth_range_mm``.
+    """
+    psi = phase.psi
+    side = phase.side if phase.side is not None else np.zeros(psi.shape, np.int8)
+    q = np.asarray(orders, np.float64)
+    out = np.full(psi.shape, np.nan)
+    mod = np.ascontiguousarray(modulation, np.float32)
+    if mod.shape != psi.shape:
+        raise ValueError(f"modulation is {mod.shape}, the phase {psi.shape}")
+    fin = q[np.isfinite(q)]
+    if fin.size == 0:
+        return out
+    q_lo = int(fin.min())
+    normals = _normal_table(model, q_lo, int(fin.max()) + 1)
+    near, far = depth_range_mm
+    out = _disparity_kernel(psi, phase.segment, side, q, mod, float(min_modulation), q_lo, normals,
+                            np.asarray(model.point, np.float64), *view.args(), float(near), float(far), out)
+    # the outermost pixel of a run (its phase mixes in what lies beyond) is left out
+    fin = np.isfinite(out)
+    edge = np.ones_like(fin)
+    edge[:, 1:-1] = ~(fin[:, :-2] & fin[:, 2:])
+    out[edge] = np.nan
+    return out
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _unoccluded_kernel(d_a, only, d_b, sign, tol, ok):
+    h, w = d_a.shape
+    front = np.empty(w)
+    for y in range(h):
+        # what view b's points would hide in view a: the nearest disparity landing on each column
+        front[:] = -np.inf
+        for xb in range(w):
+            db = d_b[y, xb]
+            if np.isfinite(db):
+                xa = xb - sign * db
+                for c in (int(np.floor(xa)), int(np.floor(xa)) + 1):
+                    if 0 <= c < w and db > front[c]:
+                        front[c] = db
+        for x in range(w):
+            ok[y, x] = False
+            da = d_a[y, x]
+            if not only[y, x] or not np.isfinite(da):
+                continue
+            # a surface that b sees in front of this point along this camera's ray hides it from
+            # this camera: the point cannot be what it saw
+            if front[x] > da + tol:
+                continue
+            xb = int(np.rint(x + sign * da))
+            if xb < 0 or xb >= w:
+                ok[y, x] = True
+                continue
+            db = d_b[y, xb]
+            # b sees nothing there (it may not decode it), the same surface, or a nearer one hiding
+            # it; a farther one there means this point would stand in its way
+            ok[y, x] = not np.isfinite(db) or db > da - tol
+    return ok
+
+
+def unoccluded(disp_a: np.ndarray, single: np.ndarray, disp_b: np.ndarray, sign: float, tol_px: float) -> np.ndarray:
+    """Which single-view pixels of view a the other view b does not contradict.
+
+    disp_a, disp_b : (H, W) ``x_left - x_right`` on each view's grid, NaN where none.  single : (H, W)
+    bool, the pixels of a that only the projector triangulated.  sign : -1 from left to right
+    (``x_right = x_left - d``), +1 from right to left.  A pixel stays when no point of b lies in front
+    of it on its own camera ray (b's points projected into a, nearer by ``tol_px``), and b has at its
+    partner column no disparity, the same one within ``tol_px``, or a larger one (a nearer surface
+    occludes it from b).
+    """
+    da = np.ascontiguousarray(disp_a, np.float64)
+    db = np.ascontiguousarray(disp_b, np.float64)
+    if da.shape != db.shape or np.shape(single) != da.shape:
+        raise ValueError(f"disp_a, single and disp_b must share one (H, W) shape, got {da.shape}, "
+                         f"{np.shape(single)}, {db.shape}")
+    return _unoccluded_kernel(da, np.ascontiguousarray(single, np.bool_), db, float(sign), float(tol_px),
+                              np.empty(da.shape, np.bool_))
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _right_only_kernel(valid_r, disp_r, valid_l, out):
+    h, w = valid_r.shape
+    n = 0
+    for y in range(h):
+        for x in range(w):
+            if not valid_r[y, x]:
+                continue
+            xl = x + disp_r[y, x]
+            x0 = int(np.floor(xl))
+            seen = False
+            for k in (x0, x0 + 1):
+                if 0 <= k < w and valid_l[y, k]:
+                    seen = True
+            if not seen:
+                out[n] = y * w + x
+                n += 1
+    return out[:n]
+
+
+def right_only_pixels(valid_right: np.ndarray, disp_right: np.ndarray, valid_left: np.ndarray) -> np.ndarray:
+    """Flat indices of the right map's valid pixels whose left partner column has no point (seen by
+    the right camera only): the left grid's cloud misses them.  (H, W) inputs, disparity in px."""
+    vr = np.ascontiguousarray(valid_right, np.bool_)
+    if np.shape(disp_right) != vr.shape or np.shape(valid_left) != vr.shape:
+        raise ValueError("valid_right, disp_right and valid_left must share one (H, W) shape")
+    return _right_only_kernel(vr, np.ascontiguousarray(disp_right, np.float64),
+                              np.ascontiguousarray(valid_left, np.bool_), np.empty(vr.size, np.int64))
