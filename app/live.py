@@ -259,18 +259,20 @@ class FrameQueue:
 
 
 def default_reconstruct():
-    """``fringescan.reconstruction.reconstruct_frame``."""
-    from fringescan.reconstruction import reconstruct_frame
+    """``fringescan.reconstruction.ScanReconstructor()``: ``reconstruct_frame`` that carries the projector
+    pencil from frame to frame."""
+    from fringescan.reconstruction import ScanReconstructor
 
-    return reconstruct_frame
+    return ScanReconstructor()
 
 
 def _warm_up(rig, fuser=None) -> None:
     """Compile (or load from the disk cache) the reconstruction's kernels, and the fuser's, on a
     synthetic frame: the first real frame then costs what every frame costs."""
-    from fringescan.reconstruction import reconstruct_frame, warm_up_frame
+    from fringescan.reconstruction import reconstruct_frame, warm_up_frame, warm_up_single_view
 
     result = reconstruct_frame(rig, warm_up_frame(rig))
+    warm_up_single_view()
     if fuser is not None:
         fuser.push(result)
         fuser.push(result)
@@ -296,8 +298,9 @@ def _reconstruction_process(conn, rig, fuse_window: int) -> None:
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
-    from fringescan.reconstruction import reconstruct_frame
+    from fringescan.reconstruction import ScanReconstructor
 
+    reconstruct_frame = ScanReconstructor()
     fuser = None
     if fuse_window:
         from fringescan.spacetime import TemporalFuser

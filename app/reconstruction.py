@@ -29,6 +29,7 @@ from .core.projector import (
     ViewGeometry,
     crossing_orders,
     fit_projector_model,
+    match_with_projector,
     projector_disparity,
     right_only_pixels,
     unoccluded,
@@ -222,11 +223,14 @@ def _crop(boxes: list[tuple[int, int, int, int]], shape: tuple[int, int], pad: i
 
 
 def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptions | None = None,
-                      session_meta: dict | None = None) -> FrameResult:
+                      session_meta: dict | None = None, projector: ProjectorModel | None = None) -> FrameResult:
     """Reconstruct one stereo frame.
 
     rig : the calibrated rig (rig.json).  frame : both cameras' raw triplets.
     session_meta : session.json (optional); only its ``precompensated`` flag is read, never the period.
+    projector : the projector pencil of an earlier frame of this rig (``FrameResult.projector``): the
+        change-overs are then matched against it (left, right and projector must agree), several times
+        faster than the search; when it matches too few the search runs and the pencil is fitted again.
     """
     o = options or ReconstructionOptions()
     if not isinstance(rig, Rig):
@@ -289,9 +293,27 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     f, B = rect.focal_px, rect.baseline_mm
     off = rect.cx_left - rect.cx_right
     mo = dataclasses.replace(o.match, disparity_range_px=(f * B / far + off, f * B / near + off))
-    match, row_match = match_crossings(cross["left"], cross["right"], fms["left"].white, fms["right"].white, mo,
-                                       coarse_rows=o.coarse_rows, masks=(regions["left"].mask, regions["right"].mask),
-                                       with_row_matches=True)
+    views_geo = {c: ViewGeometry(0.0 if c == "left" else B, B, f, rect.cx_left if c == "left" else rect.cx_right,
+                                 rect.cy, off) for c in ("left", "right")}
+    match = None
+    if projector is not None:
+        # the pencil of an earlier frame (the projector is fixed to the rig): pairs checked against it
+        mid = h // 2
+        top, bottom = _both(nt, lambda: match_with_projector(projector, cross["left"], cross["right"], views_geo["left"],
+                                                             mo.disparity_range_px, rows=(0, mid)),
+                            lambda: match_with_projector(projector, cross["left"], cross["right"], views_geo["left"],
+                                                         mo.disparity_range_px, rows=(mid, h)))
+        match = np.maximum(top, bottom)  # each is -1 outside its rows
+        if (match >= 0).mean() < 0.5:  # the rig changed, or the pencil was not this projector's
+            warnings.append(f"frame {frame.index}: the earlier frame's projector pencil matched only "
+                            f"{100 * (match >= 0).mean():.0f}% of the change-overs; searching instead")
+            match, projector = None, None
+        else:
+            row_match = match
+    if match is None:
+        match, row_match = match_crossings(cross["left"], cross["right"], fms["left"].white, fms["right"].white, mo,
+                                           coarse_rows=o.coarse_rows,
+                                           masks=(regions["left"].mask, regions["right"].mask), with_row_matches=True)
     clock.lap("matching")
     ok = match >= 0
     if ok.sum() < 10:
@@ -313,21 +335,19 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     clock.lap("axis")
     # --- the projector's fringe planes, and every change-over's fringe order (counted along the rows
     # from the matched ones, so those only one camera sees have one too)
-    projector, orders = None, {}
-    if axis is not None and o.single_view and o.dense:
-        sparse_rect = rect.to_rect(sparse_all)
+    orders = {}
+    sparse_rect = rect.to_rect(sparse_all)
+    if projector is None and axis is not None and o.dense:
         projector = fit_projector_model(rect.R1 @ axis.direction, rect.R1 @ axis.point,
                                         np.where((row_match >= 0)[:, None], sparse_rect, np.nan), cross["left"])
-        if projector is not None:
-            pts_r = np.full((len(cross["right"]), 3), np.nan)
-            pts_r[match[ok]] = sparse_rect[ok]
-            views_geo = {c: ViewGeometry(0.0 if c == "left" else B, B, f, rect.cx_left if c == "left" else rect.cx_right,
-                                         rect.cy, off) for c in ("left", "right")}
-            pts = {"left": sparse_rect, "right": pts_r}
-            labels_of = {"left": lambda: labels, "right": lambda: link_fringe_curves(
-                cross["right"].x, cross["right"].polarity, cross["right"].row_start)}
-            orders = per_view(lambda c: crossing_orders(projector, pts[c], cross[c], fms[c].modulation, views_geo[c],
-                                                        labels_of[c]()))
+    if projector is not None and o.single_view and o.dense:
+        pts_r = np.full((len(cross["right"]), 3), np.nan)
+        pts_r[match[ok]] = sparse_rect[ok]
+        pts = {"left": sparse_rect, "right": pts_r}
+        labels_of = {"left": lambda: labels, "right": lambda: link_fringe_curves(
+            cross["right"].x, cross["right"].polarity, cross["right"].row_start)}
+        orders = per_view(lambda c: crossing_orders(projector, pts[c], cross[c], fms[c].modulation, views_geo[c],
+                                                    labels_of[c]()))
     clock.lap("projector")
     if not o.dense:
         cols = np.full((len(sparse), 3), 255, np.uint8)
@@ -453,3 +473,51 @@ def warm_up_frame(rig: Rig, channels: int = 1, dtype=np.uint8) -> StereoFrame:
         trips[cam] = Triplet(*imgs)
     return StereoFrame(index=0, left=trips["left"], right=trips["right"])
 
+
+
+def warm_up_single_view() -> None:
+    """Compile (or load from the disk cache) the projector-pencil kernels on a tiny exact scene: a
+    frontal wall under a pinhole projector.  ``warm_up_frame``'s plane fits no pencil (a plane's
+    fringe curves are straight lines), so those kernels would otherwise compile on the first frame."""
+    from .core.dense import HalfPeriodPhase
+    from .core.fringes import Crossings
+
+    model = ProjectorModel(direction=np.array([0.0, 1.0, 0.0]), point=np.array([-120.0, 0.0, 0.0]),
+                           e1=np.array([0.0, 0.0, 1.0]), e2=np.array([1.0, 0.0, 0.0]),
+                           coeffs=np.array([0.0, 1000.0, 4.0, 0.0]), order_rms=0.0, n_fringes=8, q_range=(0, 7))
+    view = ViewGeometry(0.0, 180.0, 800.0, 320.0, 1.0, 0.0)
+    q = np.arange(8.0)
+    x = np.tile(800.0 * (-120.0 / 700.0 + q * 0.004) + 320.0, 2)
+    pol = np.tile(np.where(q % 2 == 0, 1, -1).astype(np.int8), 2)
+    cr = Crossings(x=x, polarity=pol, row_start=np.array([0, 8, 16], np.int64), slope=np.ones(16, np.float32))
+    z = np.full(16, 700.0)
+    pts = np.stack([(x - 320.0) * z / 800.0, np.repeat([-1.0, 0.0], 8) * z / 800.0, z], axis=1)
+    mod = np.full((2, 400), 20.0, np.float32)
+    orders = crossing_orders(model, pts, cr, mod, view, np.arange(16))
+    psi = np.full((2, 400), np.nan, np.float32)
+    seg = np.full((2, 400), -1, np.int32)
+    phase = HalfPeriodPhase(psi, seg, np.ones((2, 400), np.float32), np.zeros((2, 400), np.int8))
+    disp = projector_disparity(model, phase, orders, mod, 2.5, view, (100.0, 3000.0))
+    match_with_projector(model, cr, cr, view, (-1000.0, 1000.0), rows=(0, 2))
+    only = np.zeros((2, 400), bool)
+    unoccluded(disp, only, disp, -1.0, 0.5)
+    right_only_pixels(only, disp, only)
+
+
+class ScanReconstructor:
+    """``reconstruct_frame`` for the frames of one scan: each frame's change-overs are matched against
+    the projector pencil of the frame before (the projector is fixed to the rig), the first frame and
+    any frame the pencil no longer fits search instead.  Call it as ``reconstruct_frame(rig, frame)``."""
+
+    def __init__(self, options: ReconstructionOptions | None = None) -> None:
+        self.options = options
+        self.pencil: ProjectorModel | None = None
+        self._rig: Rig | None = None
+
+    def __call__(self, rig: Rig, frame: StereoFrame, session_meta: dict | None = None) -> FrameResult:
+        if rig is not self._rig:
+            self.pencil, self._rig = None, rig
+        result = reconstruct_frame(rig, frame, self.options, session_meta=session_meta, projector=self.pencil)
+        if result.projector is not None:
+            self.pencil = result.projector
+        return result

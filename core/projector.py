@@ -592,3 +592,157 @@ def right_only_pixels(valid_right: np.ndarray, disp_right: np.ndarray, valid_lef
         raise ValueError("valid_right, disp_right and valid_left must share one (H, W) shape")
     return _right_only_kernel(vr, np.ascontiguousarray(disp_right, np.float64),
                               np.ascontiguousarray(valid_left, np.bool_), np.empty(vr.size, np.int64))
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _linked(xl, pl, rsl, a, y, max_dx):
+    # the crossing of the same polarity nearest crossing a in row y (within max_dx), or -1
+    best, bd = -1, max_dx
+    for b in range(rsl[y], rsl[y + 1]):
+        dx = abs(xl[b] - xl[a])
+        if dx < bd and pl[b] == pl[a]:
+            best, bd = b, dx
+    return best
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _trinocular_kernel(xl, pl, rsl, xr, pr, rsr, d_lo, d_hi, P, e1, e2, c, f, B, cxl, cy, off, tol, reach,
+                       min_support, miss_cost, vertical_cost, y0, y1, match):
+    # rows y0..y1-1 are decided; their neighbour rows are scored too (the vertical check needs them),
+    # so two calls on halves of the image can run side by side
+    h = rsl.size - 1
+    ya, yb = max(0, y0 - 1), min(h, y1 + 1)
+    base = rsl[ya]
+    nl = rsl[yb] - base
+    K = 8
+    # candidates: right crossings of the same polarity in the disparity range whose triangulated point
+    # lies on a fringe plane of the right parity (at most K per left crossing)
+    cj = np.full((nl, K), -1, np.int64)
+    cq = np.zeros((nl, K), np.int64)
+    cr = np.zeros((nl, K))
+    cc = np.full((nl, K), np.inf)
+    cn = np.zeros(nl, np.int64)
+    for y in range(ya, yb):
+        b0, b1 = rsr[y], rsr[y + 1]
+        ry = (y - cy) / f
+        lo = b0
+        for a in range(rsl[y], rsl[y + 1]):
+            while lo < b1 and xl[a] - xr[lo] > d_hi:
+                lo += 1
+            for b in range(lo, b1):
+                d = xl[a] - xr[b]
+                if d < d_lo:
+                    break
+                if pr[b] != pl[a]:
+                    continue
+                z = f * B / (d - off)
+                v0 = (xl[a] - cxl) / f * z - P[0]
+                v1 = ry * z - P[1]
+                v2 = z - P[2]
+                s1 = v0 * e1[0] + v1 * e1[1] + v2 * e1[2]
+                s2 = v0 * e2[0] + v1 * e2[1] + v2 * e2[2]
+                q = (c[0] * s1 + c[1] * s2) / (c[2] * s1 + c[3] * s2)
+                qi = np.rint(q)
+                r = abs(q - qi)
+                if r > tol or (int(qi) % 2 == 0) != (pl[a] > 0):
+                    continue
+                i = a - base
+                k = cn[i]
+                if k < K:
+                    cj[i, k] = b
+                    cq[i, k] = int(qi)
+                    cr[i, k] = r
+                    cn[i] = k + 1
+    # along the row: neighbour i + m should have a candidate of order q + m (one fringe per crossing
+    # along a surface).  A labelling shifted by whole periods can agree too (its points may land near
+    # other fringe planes): its larger residuals tell it, so the cost is the run's mean residual plus
+    # a penalty for each neighbour that does not agree
+    q_sel = np.full(nl, -(1 << 40), np.int64)
+    for y in range(ya, yb):
+        a0, a1 = rsl[y] - base, rsl[y + 1] - base
+        for a in range(a0, a1):
+            best = np.inf
+            for k in range(cn[a]):
+                q = cq[a, k]
+                s = 0
+                rs = cr[a, k]
+                for m in range(max(a0, a - reach), min(a1, a + reach + 1)):
+                    if m == a:
+                        continue
+                    for t in range(cn[m]):
+                        if cq[m, t] == q + (m - a):
+                            s += 1
+                            rs += cr[m, t]
+                            break
+                if s < min_support:
+                    continue
+                cc[a, k] = rs / (s + 1) + miss_cost * (2 * reach - s)
+                if cc[a, k] < best:
+                    best = cc[a, k]
+                    q_sel[a] = q
+    # across rows: the same fringe in the rows above and below keeps its order; a shifted labelling
+    # of one row disagrees with both
+    for y in range(y0, y1):
+        a0, a1 = rsl[y], rsl[y + 1]
+        best_k = np.full(a1 - a0, -1, np.int64)
+        best_c = np.full(a1 - a0, np.inf)
+        for a in range(a0, a1):
+            up = _linked(xl, pl, rsl, a, y - 1, 1.5) if y > ya else -1
+            dn = _linked(xl, pl, rsl, a, y + 1, 1.5) if y + 1 < yb else -1
+            i = a - base
+            for k in range(cn[i]):
+                cost = cc[i, k]
+                if not np.isfinite(cost):
+                    continue
+                for nb in (up, dn):
+                    if nb >= 0 and q_sel[nb - base] > -(1 << 40):
+                        cost += -vertical_cost if q_sel[nb - base] == cq[i, k] else vertical_cost
+                if cost < best_c[a - a0]:
+                    best_c[a - a0] = cost
+                    best_k[a - a0] = k
+        # one left crossing per right crossing: the cheaper keeps it
+        for i in range(a1 - a0):
+            if best_k[i] < 0:
+                continue
+            j = cj[a0 + i - base, best_k[i]]
+            for m in range(i + 1, a1 - a0):
+                if best_k[m] >= 0 and cj[a0 + m - base, best_k[m]] == j:
+                    if best_c[m] < best_c[i]:
+                        best_k[i] = -1
+                        break
+                    best_k[m] = -1
+            if best_k[i] >= 0:
+                match[a0 + i] = j
+    return match
+
+
+def match_with_projector(model: ProjectorModel, left: Crossings, right: Crossings, left_view: ViewGeometry,
+                         disparity_range_px: tuple[float, float], max_residual: float = 0.08, reach: int = 3,
+                         min_support: int = 2, miss_cost: float = 0.01, vertical_cost: float = 0.03,
+                         rows: tuple[int, int] | None = None) -> np.ndarray:
+    """Stereo matches of the change-overs, checked against the projector (three views): a left and a
+    right change-over are partners when their triangulated point lies on a fringe plane of their
+    polarity's parity, and their row neighbours' partners continue the count of orders.
+
+    model : the rig's projector pencil (rectified left frame), e.g. from an earlier frame.
+    left_view : the left rectified camera (the pair's focal length, baseline and principal points).
+    disparity_range_px : (min, max) ``x_left - x_right``.  max_residual : half-periods off an integer
+    order a pair may lie.  reach, min_support : a pair needs ``min_support`` of the ``reach``
+    crossings each side to agree with its order; the rows above and below vote too.
+    rows : (first, stop) rows to match (default all; two halves can run on two threads).
+    Returns (N_left,) int64 partner index in ``right`` or -1 (-1 too outside ``rows``).
+    """
+    d_lo, d_hi = disparity_range_px
+    match = np.full(len(left), -1, np.int64)
+    if len(left) == 0 or len(right) == 0:
+        return match
+    h = left.row_start.size - 1
+    y0, y1 = rows if rows is not None else (0, h)
+    g = left_view
+    return _trinocular_kernel(np.asarray(left.x, np.float64), np.asarray(left.polarity, np.int8),
+                              np.asarray(left.row_start, np.int64), np.asarray(right.x, np.float64),
+                              np.asarray(right.polarity, np.int8), np.asarray(right.row_start, np.int64),
+                              float(d_lo), float(d_hi), np.asarray(model.point, np.float64), model.e1, model.e2,
+                              model.coeffs, float(g.focal_px), float(g.baseline_mm), float(g.cx), float(g.cy),
+                              float(g.cx_offset), float(max_residual), int(reach), int(min_support), float(miss_cost),
+                              float(vertical_cost), int(max(0, y0)), int(min(h, y1)), match)

@@ -207,3 +207,31 @@ def test_too_few_planes_gives_no_model():
     assert fit_projector_model(np.array([0.0, 1.0, 0.0]), np.array([100.0, 0.0, 0.0]), pts, cr) is None
     with pytest.raises(ValueError, match="one per crossing"):
         fit_projector_model(np.array([0.0, 1.0, 0.0]), np.zeros(3), pts[:1], cr)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_later_frames_match_against_the_known_pencil(seed):
+    ar = make_rig(size=(480, 360), period_cam_px=11.0 + 3 * seed)
+    first = reconstruct_frame(ar.rig, render(ar, Sphere(np.array([30.0, 0.0, 700.0]), 75.0), seed=seed,
+                                                 albedo=_albedo), ReconstructionOptions(use_face=False))
+    assert first.projector is not None
+    # the next frame: the subject moved; the pencil is the rig's
+    ball = Sphere(np.array([10.0 - 10 * seed, 8.0, 680.0 + 20 * seed]), 70.0)
+    frame = render(ar, ball, seed=seed + 10, albedo=_albedo)
+    search = reconstruct_frame(ar.rig, frame, ReconstructionOptions(use_face=False))
+    tracked = reconstruct_frame(ar.rig, frame, ReconstructionOptions(use_face=False), projector=first.projector)
+    assert not tracked.warnings and tracked.projector is first.projector
+    for res in (search, tracked):
+        d = np.abs(ball.distance(res.cloud.points.astype(np.float64)))
+        assert np.sqrt(np.mean(d ** 2)) < 0.12 and np.mean(d > 1.0) < 0.001
+        ds = np.abs(ball.distance(res.sparse.astype(np.float64)))
+        assert np.median(ds) < 0.1
+    assert len(tracked.cloud) > 0.97 * len(search.cloud)
+    # a pencil that is not this rig's projector: noticed, and the frame searched instead
+    other = make_rig(size=(480, 360), period_cam_px=11.0 + 3 * seed, proj_centre=(-60.0, 80.0, 30.0))
+    alien = reconstruct_frame(other.rig, render(other, Sphere(np.array([30.0, 0.0, 700.0]), 75.0), seed=seed,
+                                                albedo=_albedo), ReconstructionOptions(use_face=False)).projector
+    assert alien is not None
+    fallback = reconstruct_frame(ar.rig, frame, ReconstructionOptions(use_face=False), projector=alien)
+    assert any("searching instead" in w for w in fallback.warnings)
+    assert len(fallback.cloud) == len(search.cloud)

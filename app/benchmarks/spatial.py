@@ -124,8 +124,13 @@ def run(args: argparse.Namespace) -> None:
             sim_s = time.perf_counter() - t0
             reader = SessionReader(session)
             truth = Truth(out / "truth")
-            reconstruct_frame(reader.rig, reader.read_frame(reader.indices[0]), session_meta=reader.meta)  # warm-up (JIT)
+            # warm-up (JIT); its projector pencil is what a scan's later frames start from
+            first = reconstruct_frame(reader.rig, reader.read_frame(reader.indices[0]), session_meta=reader.meta)
+            pencil = first.projector
+            reconstruct_frame(reader.rig, reader.read_frame(reader.indices[0]), session_meta=reader.meta,
+                              projector=pencil)
             stage_ms: dict[str, list[float]] = {}
+            tracked_ms: dict[str, list[float]] = {}
             for index in reader.indices:
                 frame = reader.read_frame(index)
                 res = reconstruct_frame(reader.rig, frame, session_meta=reader.meta)  # timed run
@@ -149,7 +154,8 @@ def run(args: argparse.Namespace) -> None:
                 sg_score, sg_extras = score_against_truth(sg_pts, truth, index)
                 sg_comp = completeness(sg_pts, surf)
                 print(f"[{name}] frame {index}: sparse {len(res.sparse)}, dense {len(res.cloud)} "
-                      f"(dense/sparse {res.dense_to_sparse_ratio:.1f}); simulated in {sim_s:.1f} s")
+                      f"(dense/sparse {res.dense_to_sparse_ratio:.1f}; {res.single_view_points} from one camera and "
+                      f"the projector); simulated in {sim_s:.1f} s")
                 print(f"  ours  : {score.line()}  signed {score.signed_mean:+.4f}  completeness "
                       f"{100 * comp:.2f}%  {res.timings_ms['total']:.0f} ms wall, {cpu_ms:.0f} ms CPU  "
                       f"peak numpy mem {peak / 2**20:.0f} MiB")
@@ -166,7 +172,22 @@ def run(args: argparse.Namespace) -> None:
                       + (f"  radius err {sg_extras.get('radius_error_mm', float('nan')):+.4f}" if sg_extras else ""))
                 if res.warnings:
                     print("  warnings: " + "; ".join(res.warnings))
-            med = {k: float(np.median(v)) for k, v in stage_ms.items()}
-            print(f"  [{name}] median ms per stage: " + " ".join(f"{k}={v:.1f}" for k, v in med.items()))
+                if pencil is not None:
+                    # a later frame of a scan: the change-overs matched against the pencil already known
+                    cpu0 = time.process_time()
+                    tr = reconstruct_frame(reader.rig, frame, session_meta=reader.meta, projector=pencil)
+                    tr_cpu = 1e3 * (time.process_time() - cpu0)
+                    for k, v in tr.timings_ms.items():
+                        tracked_ms.setdefault(k, []).append(v)
+                    tr_score, tr_extras = score_against_truth(tr.cloud.points, truth, index)
+                    print(f"  tracked (pencil from the frame before): {tr_score.line()}  completeness "
+                          f"{100 * completeness(tr.cloud.points, surf):.2f}%  {tr.timings_ms['total']:.0f} ms wall, "
+                          f"{tr_cpu:.0f} ms CPU" + (f"  radius err {tr_extras['radius_error_mm']:+.4f}"
+                                                   if "radius_error_mm" in tr_extras else "")
+                          + (f"  warnings: {'; '.join(tr.warnings)}" if tr.warnings else ""))
+            for label, ms in (("median ms per stage", stage_ms), ("tracked, median ms per stage", tracked_ms)):
+                if ms:
+                    med = {k: float(np.median(v)) for k, v in ms.items()}
+                    print(f"  [{name}] {label}: " + " ".join(f"{k}={v:.1f}" for k, v in med.items()))
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"peak RSS of this process {rss:.0f} MiB")

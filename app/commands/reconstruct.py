@@ -35,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
 
     from fringescan.core.mesh import grid_mesh
     from fringescan.export import write_mesh_ply, write_obj, write_ply
-    from fringescan.reconstruction import ReconstructionOptions, reconstruct_frame
+    from fringescan.reconstruction import ReconstructionOptions, ScanReconstructor
     from fringescan.core.records import PointCloud
     from fringescan.session import SessionError, SessionReader
     from tqdm import tqdm
@@ -55,6 +55,7 @@ def run(args: argparse.Namespace) -> int:
                              f"which is not installed here ({exc})") from None
         fuser = TemporalFuser(reader.rig, window=args.temporal)
     options = ReconstructionOptions(use_face=not args.no_face)
+    scan = ScanReconstructor(options)  # later frames start from the projector pencil of the one before
     indices = _frame_range(args.frames, list(reader.indices))
     failed, unreadable = [], []
     bar = tqdm(indices, desc="reconstruct", unit="frame")
@@ -66,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
             unreadable.append(index)
             write_ply(out / f"cloud_{index:06d}.ply", PointCloud.empty())
             continue
-        result = reconstruct_frame(reader.rig, frame, options, session_meta=reader.meta)
+        result = scan(reader.rig, frame, session_meta=reader.meta)
         for w in result.warnings:
             log.warning(w)
         cloud = fuser.push(result) if fuser is not None else result.cloud
@@ -79,7 +80,8 @@ def run(args: argparse.Namespace) -> int:
         if result.axis is not None:
             d = result.axis.direction
             axis = f"; projector axis ({d[0]:+.4f}, {d[1]:+.4f}, {d[2]:+.4f}) from {result.axis.n_planes} planes"
-        tqdm.write(f"frame {index:06d}: {len(result.sparse)} sparse, {len(result.cloud)} dense"
+        tqdm.write(f"frame {index:06d}: {len(result.sparse)} sparse, {len(result.cloud)} dense "
+                   f"({result.single_view_points} seen by one camera only)"
                    f"{f', {len(cloud)} fused' if fuser is not None else ''} points; "
                    f"{t.get('total', 0):.0f} ms ({stages}){axis}")
         # with --temporal the mesh is the fused model (its finer grid), else the spatial one
