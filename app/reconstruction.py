@@ -509,15 +509,27 @@ class ScanReconstructor:
     the projector pencil of the frame before (the projector is fixed to the rig), the first frame and
     any frame the pencil no longer fits search instead.  Call it as ``reconstruct_frame(rig, frame)``."""
 
-    def __init__(self, options: ReconstructionOptions | None = None) -> None:
-        self.options = options
+    def __init__(self, options: ReconstructionOptions | None = None, depth_margin: float = 0.3) -> None:
+        self.options = options or ReconstructionOptions()
+        self.depth_margin = depth_margin
         self.pencil: ProjectorModel | None = None
+        self.depth_mm: tuple[float, float] | None = None
         self._rig: Rig | None = None
 
     def __call__(self, rig: Rig, frame: StereoFrame, session_meta: dict | None = None) -> FrameResult:
         if rig is not self._rig:
-            self.pencil, self._rig = None, rig
-        result = reconstruct_frame(rig, frame, self.options, session_meta=session_meta, projector=self.pencil)
+            self.pencil, self.depth_mm, self._rig = None, None, rig
+        o = self.options
+        if self.pencil is not None and self.depth_mm is not None:
+            # the subject moves little between frames: search depths near the last frame's (the
+            # matcher then weighs a few candidates per change-over, not the whole row)
+            near, far = o.depth_range_mm
+            lo, hi = self.depth_mm
+            o = dataclasses.replace(o, depth_range_mm=(max(near, lo * (1 - self.depth_margin)),
+                                                       min(far, hi * (1 + self.depth_margin))))
+        result = reconstruct_frame(rig, frame, o, session_meta=session_meta, projector=self.pencil)
         if result.projector is not None:
             self.pencil = result.projector
+        z = np.asarray(result.sparse, np.float64)[:, 2] if len(result.sparse) > 100 else None
+        self.depth_mm = (float(np.percentile(z, 0.1)), float(np.percentile(z, 99.9))) if z is not None else None
         return result
