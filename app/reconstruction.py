@@ -223,7 +223,8 @@ def _crop(boxes: list[tuple[int, int, int, int]], shape: tuple[int, int], pad: i
 
 
 def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptions | None = None,
-                      session_meta: dict | None = None, projector: ProjectorModel | None = None) -> FrameResult:
+                      session_meta: dict | None = None, projector: ProjectorModel | None = None,
+                      depth_hint_mm: tuple[float, float] | None = None) -> FrameResult:
     """Reconstruct one stereo frame.
 
     rig : the calibrated rig (rig.json).  frame : both cameras' raw triplets.
@@ -231,6 +232,8 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     projector : the projector pencil of an earlier frame of this rig (``FrameResult.projector``): the
         change-overs are then matched against it (left, right and projector must agree), several times
         faster than the search; when it matches too few the search runs and the pencil is fitted again.
+    depth_hint_mm : (near, far) where the subject is expected (e.g. near the last frame's depths): the
+        matching against the pencil looks only there; the search, if it runs, uses the full range.
     """
     o = options or ReconstructionOptions()
     if not isinstance(rig, Rig):
@@ -299,10 +302,15 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     if projector is not None:
         # the pencil of an earlier frame (the projector is fixed to the rig): pairs checked against it
         mid = h // 2
+        d_range = mo.disparity_range_px
+        if depth_hint_mm is not None:
+            lo, hi = max(near, depth_hint_mm[0]), min(far, depth_hint_mm[1])
+            if lo < hi:
+                d_range = (f * B / hi + off, f * B / lo + off)
         top, bottom = _both(nt, lambda: match_with_projector(projector, cross["left"], cross["right"], views_geo["left"],
-                                                             mo.disparity_range_px, rows=(0, mid)),
+                                                             d_range, rows=(0, mid)),
                             lambda: match_with_projector(projector, cross["left"], cross["right"], views_geo["left"],
-                                                         mo.disparity_range_px, rows=(mid, h)))
+                                                         d_range, rows=(mid, h)))
         match = np.maximum(top, bottom)  # each is -1 outside its rows
         if (match >= 0).mean() < 0.5:  # the rig changed, or the pencil was not this projector's
             warnings.append(f"frame {frame.index}: the earlier frame's projector pencil matched only "
@@ -519,15 +527,13 @@ class ScanReconstructor:
     def __call__(self, rig: Rig, frame: StereoFrame, session_meta: dict | None = None) -> FrameResult:
         if rig is not self._rig:
             self.pencil, self.depth_mm, self._rig = None, None, rig
-        o = self.options
-        if self.pencil is not None and self.depth_mm is not None:
-            # the subject moves little between frames: search depths near the last frame's (the
-            # matcher then weighs a few candidates per change-over, not the whole row)
-            near, far = o.depth_range_mm
-            lo, hi = self.depth_mm
-            o = dataclasses.replace(o, depth_range_mm=(max(near, lo * (1 - self.depth_margin)),
-                                                       min(far, hi * (1 + self.depth_margin))))
-        result = reconstruct_frame(rig, frame, o, session_meta=session_meta, projector=self.pencil)
+        hint = None
+        if self.depth_mm is not None:
+            # the subject moves little between frames: match near the last frame's depths (a few
+            # candidates per change-over, not the whole row)
+            hint = (self.depth_mm[0] * (1 - self.depth_margin), self.depth_mm[1] * (1 + self.depth_margin))
+        result = reconstruct_frame(rig, frame, self.options, session_meta=session_meta, projector=self.pencil,
+                                   depth_hint_mm=hint)
         if result.projector is not None:
             self.pencil = result.projector
         z = np.asarray(result.sparse, np.float64)[:, 2] if len(result.sparse) > 100 else None

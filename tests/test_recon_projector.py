@@ -235,3 +235,29 @@ def test_later_frames_match_against_the_known_pencil(seed):
     fallback = reconstruct_frame(ar.rig, frame, ReconstructionOptions(use_face=False), projector=alien)
     assert any("searching instead" in w for w in fallback.warnings)
     assert len(fallback.cloud) == len(search.cloud)
+
+
+def test_scan_reconstructor_tracks_the_pencil_and_recovers_from_a_jump():
+    from fringescan.reconstruction import ScanReconstructor
+
+    ar = make_rig(size=(480, 360), period_cam_px=12.0)
+    scan = ScanReconstructor(ReconstructionOptions(use_face=False))
+    # the ball drifts, then jumps 250 mm back (far outside the last frame's depths and the margin)
+    centres = [(30.0, 0.0, 700.0), (25.0, 3.0, 705.0), (20.0, 5.0, 960.0)]
+    for k, c in enumerate(centres):
+        ball = Sphere(np.array(c), 75.0)
+        frame = render(ar, ball, seed=k, albedo=_albedo)
+        res = scan(ar.rig, frame)
+        alone = reconstruct_frame(ar.rig, frame, ReconstructionOptions(use_face=False))
+        d = np.abs(ball.distance(res.cloud.points.astype(np.float64)))
+        d0 = np.abs(ball.distance(alone.cloud.points.astype(np.float64)))
+        # as good as the frame reconstructed on its own (depth errors grow as z squared: 0.23 mm here at 960 mm)
+        assert len(d) > 0.97 * len(d0) and np.sqrt(np.mean(d ** 2)) < 1.05 * np.sqrt(np.mean(d0 ** 2)) + 0.005, k
+        s = (c[2] / 700.0) ** 2
+        assert np.sqrt(np.mean(d ** 2)) < 0.25 * s and np.mean(d > s) < 0.002, k
+        if k == 1:
+            assert not res.warnings  # matched against the first frame's pencil
+        if k == 2:
+            assert any("searching instead" in w for w in res.warnings)
+        assert scan.pencil is not None
+    assert scan.depth_mm[0] > 850  # the depths now followed the jump
