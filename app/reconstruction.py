@@ -517,7 +517,7 @@ class ScanReconstructor:
     the projector pencil of the frame before (the projector is fixed to the rig), the first frame and
     any frame the pencil no longer fits search instead.  Call it as ``reconstruct_frame(rig, frame)``."""
 
-    def __init__(self, options: ReconstructionOptions | None = None, depth_margin: float = 0.3) -> None:
+    def __init__(self, options: ReconstructionOptions | None = None, depth_margin: float = 0.15) -> None:
         self.options = options or ReconstructionOptions()
         self.depth_margin = depth_margin
         self.pencil: ProjectorModel | None = None

@@ -595,13 +595,16 @@ def right_only_pixels(valid_right: np.ndarray, disp_right: np.ndarray, valid_lef
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
-def _linked(xl, pl, rsl, a, y, max_dx):
-    # the crossing of the same polarity nearest crossing a in row y (within max_dx), or -1
+def _linked(xl, pl, start, stop, a, max_dx):
+    # the crossing of a's polarity nearest it among xl[start:stop] (sorted, from the first one
+    # within max_dx on), or -1
     best, bd = -1, max_dx
-    for b in range(rsl[y], rsl[y + 1]):
-        dx = abs(xl[b] - xl[a])
-        if dx < bd and pl[b] == pl[a]:
-            best, bd = b, dx
+    for b in range(start, stop):
+        dx = xl[b] - xl[a]
+        if dx > max_dx:
+            break
+        if abs(dx) < bd and pl[b] == pl[a]:
+            best, bd = b, abs(dx)
     return best
 
 
@@ -686,9 +689,19 @@ def _trinocular_kernel(xl, pl, rsl, xr, pr, rsr, d_lo, d_hi, P, e1, e2, c, f, B,
         a0, a1 = rsl[y], rsl[y + 1]
         best_k = np.full(a1 - a0, -1, np.int64)
         best_c = np.full(a1 - a0, np.inf)
+        pu = rsl[y - 1] if y > ya else 0
+        pd = rsl[y + 1] if y + 1 < yb else 0
         for a in range(a0, a1):
-            up = _linked(xl, pl, rsl, a, y - 1, 1.5) if y > ya else -1
-            dn = _linked(xl, pl, rsl, a, y + 1, 1.5) if y + 1 < yb else -1
+            # the same fringe in the rows above and below: pointers that only move right
+            up, dn = -1, -1
+            if y > ya:
+                while pu < rsl[y] and xl[pu] < xl[a] - 1.5:
+                    pu += 1
+                up = _linked(xl, pl, pu, rsl[y], a, 1.5)
+            if y + 1 < yb:
+                while pd < rsl[y + 2] and xl[pd] < xl[a] - 1.5:
+                    pd += 1
+                dn = _linked(xl, pl, pd, rsl[y + 2], a, 1.5)
             i = a - base
             for k in range(cn[i]):
                 cost = cc[i, k]
