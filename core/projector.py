@@ -425,20 +425,30 @@ def crossing_orders(model: ProjectorModel, points: np.ndarray, crossings: Crossi
             normals, q_lo, np.asarray(model.point, np.float64), *view.args())
     q = _propagate_kernel(q, *args)
     if labels is not None and len(labels) == len(q):
-        known = np.isfinite(q)
         lab = np.asarray(labels, np.int64)
-        if known.any():
-            # a curve takes an order only where all its known members agree
-            ul, inv = np.unique(lab, return_inverse=True)
-            lo = np.full(ul.size, np.inf)
-            hi = np.full(ul.size, -np.inf)
-            np.minimum.at(lo, inv[known], q[known])
-            np.maximum.at(hi, inv[known], q[known])
-            agree = np.isfinite(lo) & (lo == hi)
-            fill = ~known & agree[inv]
-            q[fill] = lo[inv[fill]]
+        if lab.size and (lab.min() < 0 or lab.max() >= 4 * lab.size + 64):
+            lab = np.unique(lab, return_inverse=True)[1].reshape(-1)
+        if _curve_orders_kernel(q, lab, int(lab.max()) + 1 if lab.size else 0):
             q = _propagate_kernel(q, *args)
     return q
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _curve_orders_kernel(q, lab, n_lab):
+    # a curve gives its order to its unknown members where all its known members agree
+    lo = np.full(n_lab, np.inf)
+    hi = np.full(n_lab, -np.inf)
+    for i in range(q.size):
+        if np.isfinite(q[i]):
+            lo[lab[i]] = min(lo[lab[i]], q[i])
+            hi[lab[i]] = max(hi[lab[i]], q[i])
+    filled = False
+    for i in range(q.size):
+        c = lab[i]
+        if not np.isfinite(q[i]) and np.isfinite(lo[c]) and lo[c] == hi[c]:
+            q[i] = lo[c]
+            filled = True
+    return filled
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
@@ -474,6 +484,13 @@ def _disparity_kernel(psi, seg, side, q_cross, mod, min_mod, q_lo, normals, P, c
                                  float(x), float(y), P, cam_x, B, f, cx, cy, off)
             if d_lo < d < d_hi:
                 out[y, x] = d
+        # the outermost pixel of a run (its phase mixes in what lies beyond) is left out
+        prev = False
+        for x in range(w):
+            cur = np.isfinite(out[y, x])
+            if cur and (not prev or x + 1 >= w or not np.isfinite(out[y, x + 1])):
+                out[y, x] = np.nan
+            prev = cur
     return out
 
 
@@ -503,11 +520,6 @@ def projector_disparity(model: ProjectorModel, phase: HalfPeriodPhase, orders: n
     near, far = depth_range_mm
     out = _disparity_kernel(psi, phase.segment, side, q, mod, float(min_modulation), q_lo, normals,
                             np.asarray(model.point, np.float64), *view.args(), float(near), float(far), out)
-    # the outermost pixel of a run (its phase mixes in what lies beyond) is left out
-    fin = np.isfinite(out)
-    edge = np.ones_like(fin)
-    edge[:, 1:-1] = ~(fin[:, :-2] & fin[:, 2:])
-    out[edge] = np.nan
     return out
 
 
