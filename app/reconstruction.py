@@ -31,6 +31,7 @@ from .core.projector import (
     fit_projector_model,
     match_with_projector,
     projector_disparity,
+    refit_projector_model,
     right_only_pixels,
     unoccluded,
 )
@@ -345,6 +346,9 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     # from the matched ones, so those only one camera sees have one too)
     orders = {}
     sparse_rect = rect.to_rect(sparse_all)
+    if projector is not None:
+        # the earlier frame's pencil, refined on this frame's points (the subject's depths here)
+        projector = refit_projector_model(projector, sparse_rect[ok])
     if projector is None and axis is not None and o.dense:
         projector = fit_projector_model(rect.R1 @ axis.direction, rect.R1 @ axis.point,
                                         np.where((row_match >= 0)[:, None], sparse_rect, np.nan), cross["left"])
@@ -375,8 +379,7 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     inv = np.full(len(cross["right"]), -1, np.int64)
     inv[match[ok]] = np.flatnonzero(ok)
     def dense_match(a: str, b: str, match_ab: np.ndarray):
-        x_b, wgt = match_dense(ph[a], cross[a], cross[b], ph[b], match_ab)
-        return x_b, wgt, finite_box(x_b)
+        return match_dense(ph[a], cross[a], cross[b], ph[b], match_ab, with_box=True)
 
     (xr_of_l, w_l, box_l), (xl_of_r, w_r, box_r) = _both(nt, lambda: dense_match("left", "right", match),
                                                          lambda: dense_match("right", "left", inv))

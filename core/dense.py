@@ -18,6 +18,7 @@ import numba
 import numpy as np
 
 from .fringes import Crossings
+from .selection import median
 
 HALF_PI = np.pi / 2
 
@@ -133,7 +134,7 @@ def _phase_kernel(sine, mod, x, pol, rs, peak, gap_factor, min_w, min_mod, psi, 
         for a in range(a0, a1 - 1):
             gaps[ng] = x[a + 1] - x[a]
             ng += 1
-        med = np.median(gaps[:ng])
+        med = median(gaps, ng)  # in place, no copy per row
         closed = closed_b[:a1 - a0]  # closed[k]: a half-period starts at crossing a0 + k
         closed[:] = False
         for a in range(a0, a1 - 1):
@@ -208,7 +209,11 @@ def _phase_kernel(sine, mod, x, pol, rs, peak, gap_factor, min_w, min_mod, psi, 
                     v[q] = vl + t * (vr - vl)
                     wt[q] = max(min_w, 1.0 - peak * peak)
                 i = j
-            _pava(v, wt, pv_b, pw_b, pc_b)
+            mono = True  # as a rule the phase already rises: the isotonic fit is then the identity
+            for i in range(1, n):
+                mono &= v[i - 1] <= v[i]
+            if not mono:
+                _pava(v, wt, pv_b, pw_b, pc_b)
             closed[a - a0] = True
             for i in range(n):
                 psi[y, p0 + i] = min(max(v[i], 0.0), np.pi)
@@ -322,9 +327,11 @@ def _collect(y, j, start, xb, rs_b, psi_b, seg_b, side_b, sx, sv):
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _match_kernel(psi_a, seg_a, side_a, rs_a, xa_cross, xb_cross, rs_b, psi_b, seg_b, side_b, match, wgt_a, wgt_b,
-                  out_x, out_w):
-    # rows are independent; every output pixel is written
+                  out_x, out_w, box):
+    # rows are independent; every output pixel is written.  box gets (x0, y0, x1, y1), end-exclusive,
+    # of the finite out_x (all 0 when none): the bounding box comes free with the writes
     h, w = psi_a.shape
+    bx0, by0, bx1, by1 = w, h, 0, 0
     wb = psi_b.shape[1]
     sx = np.empty(4 * w + 8)
     sv = np.empty(4 * w + 8)
@@ -381,6 +388,11 @@ def _match_kernel(psi_a, seg_a, side_a, rs_a, xa_cross, xb_cross, rs_b, psi_b, s
                     else:
                         xm = 0.5 * (sx[lo] + sx[hi])
                     out_x[y, x] = xm
+                    if np.isfinite(xm):
+                        bx0 = min(bx0, x)
+                        bx1 = max(bx1, x + 1)
+                        by0 = min(by0, y)
+                        by1 = y + 1
                     # confidence combining both views' phase conditioning, the partner's taken at
                     # the nearest pixel of the matched column
                     qb = min(max(int(np.rint(xm)), 0), wb - 1) if np.isfinite(xm) else 0
@@ -392,103 +404,192 @@ def _match_kernel(psi_a, seg_a, side_a, rs_a, xa_cross, xb_cross, rs_b, psi_b, s
                         wb_ = max(wb_, 1e-6)
                         out_w[y, x] = wa_ * wb_ / (wa_ + wb_)
                 x += 1
+    if by1 == 0:
+        bx0, by0, bx1 = 0, 0, 0
+    box[0], box[1], box[2], box[3] = bx0, by0, bx1, by1
     return out_x
 
 
 def match_dense(phase_a: HalfPeriodPhase, crossings_a: Crossings, crossings_b: Crossings,
-                phase_b: HalfPeriodPhase, match_ab: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                phase_b: HalfPeriodPhase, match_ab: np.ndarray, with_box: bool = False):
     """For every pixel of view a, the sub-pixel column in view b where the phase is the same.
 
     phase_a, phase_b : unfolded phases of the two views (same rectified rows).
     crossings_a, crossings_b : the views' change-overs.  match_ab : (N_a,) int64 partner in b of each crossing of a.
     Returns (x_b, weight): (H, W) float64 column in b (NaN where unmatched) and (H, W) float32
-    confidence combining both views' phase conditioning.
+    confidence combining both views' phase conditioning.  with_box : also return the (x0, y0, x1, y1)
+    box of the finite x_b, as :func:`fringescan.core.localize.finite_box` gives it (without its
+    full-image scan).
     """
     h, w = phase_a.psi.shape
     out_x = np.empty((h, w))
     out_w = np.empty((h, w), np.float32)
     side_a = phase_a.side if phase_a.side is not None else np.zeros(phase_a.psi.shape, np.int8)
     side_b = phase_b.side if phase_b.side is not None else np.zeros(phase_b.psi.shape, np.int8)
+    box = np.zeros(4, np.int64)
     _match_kernel(phase_a.psi, phase_a.segment, side_a, crossings_a.row_start, crossings_a.x, crossings_b.x,
                   crossings_b.row_start, phase_b.psi, phase_b.segment, side_b, match_ab, phase_a.weight,
-                  phase_b.weight, out_x, out_w)
+                  phase_b.weight, out_x, out_w, box)
+    if with_box:
+        return out_x, out_w, tuple(int(v) for v in box)
     return out_x, out_w
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _refit_plane(d, wt, todo, ry, rx, edge, out):
+def _col_add(d, wt, yy, yr, c0, sgn, S, dq):
+    # adds (sgn +1) or removes (-1) row yy to the column sums S of the usable pixels (finite, weight
+    # > 0): q, q t, q t^2, q v, q v t, count, with t = yy - yr and v = d - c0; writes the row of dq
+    # (d where usable, else NaN)
+    t = float(yy - yr)
+    drow = d[yy]
+    wrow = wt[yy]
+    dqr = dq[yy]
+    s0 = S[0]
+    s1 = S[1]
+    s2 = S[2]
+    v0 = S[3]
+    v1 = S[4]
+    nn = S[5]
+    for x in range(d.shape[1]):
+        v = drow[x]
+        q = np.float64(wrow[x])
+        ok = (q > 0) & (v == v)
+        dqr[x] = v if ok else np.nan
+        q = sgn * q if ok else 0.0
+        v = v - c0 if ok else 0.0
+        qt = q * t
+        s0[x] += q
+        s1[x] += qt
+        s2[x] += qt * t
+        v0[x] += q * v
+        v1[x] += qt * v
+        nn[x] += sgn if ok else 0.0
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _refit_plane(d, wt, todo, ry, rx, edge, c0, out):
     # weighted least-squares plane in a window, edge-aware: a neighbour beyond the slope-tolerant
-    # threshold is another surface; the fitted centre value replaces the pixels in ``todo``.  The
-    # data are taken relative to the centre (better conditioned), the moments summed row by row
+    # threshold is another surface; the fitted centre value replaces the pixels in ``todo``.
+    # The moments of all usable neighbours come from column sums rolled down the rows (anchored
+    # afresh every 16 rows: small coordinates, no drift); the neighbours of another surface, a few
+    # as a rule, are then taken out pixel by pixel (cheaper than summing every window: 1.7x here)
     h, w = d.shape
     thr = np.empty(2 * rx + 1)
     for i in range(2 * rx + 1):
         thr[i] = edge * (1.0 + 0.5 * abs(i - rx))
+    y_first = h
+    y_last = -1
     for y in range(h):
         for x in range(w):
+            if todo[y, x]:
+                y_first = min(y_first, y)
+                y_last = y
+                break
+    S = np.zeros((6, w))
+    C = np.zeros((6, w))  # the row's column sums centred on it: q, q dy, q dy^2, q v, q v dy, count
+    dq = np.empty((h, w))
+    yr = -1
+    lo_row = 0
+    hi_row = -1  # rows [lo_row, hi_row] are in S
+    for y in range(y_first, y_last + 1):
+        a = max(0, y - ry)
+        b = min(h - 1, y + ry)
+        if yr < 0 or y - yr >= 16:
+            S[:] = 0.0
+            yr = y
+            for yy in range(a, b + 1):
+                _col_add(d, wt, yy, yr, c0, 1.0, S, dq)
+        else:
+            for yy in range(lo_row, a):
+                _col_add(d, wt, yy, yr, c0, -1.0, S, dq)
+            for yy in range(hi_row + 1, b + 1):
+                _col_add(d, wt, yy, yr, c0, 1.0, S, dq)
+        lo_row, hi_row = a, b
+        x0 = 0
+        while x0 < w and not todo[y, x0]:
+            x0 += 1
+        if x0 == w:
+            continue
+        x1 = w
+        while not todo[y, x1 - 1]:
+            x1 -= 1
+        t = float(y - yr)
+        for x in range(max(0, x0 - rx), min(w, x1 + rx)):
+            s0 = S[0, x]
+            s1 = S[1, x]
+            C[0, x] = s0
+            C[1, x] = s1 - t * s0
+            C[2, x] = S[2, x] - 2.0 * t * s1 + t * t * s0
+            C[3, x] = S[3, x]
+            C[4, x] = S[4, x] - t * S[3, x]
+            C[5, x] = S[5, x]
+        for x in range(x0, x1):
             c = d[y, x]
             if np.isnan(c) or not todo[y, x]:
                 continue
-            a00 = a01 = a02 = a11 = a12 = a22 = r0 = r1 = r2 = 0.0
-            cnt = 0
             xa, xb = max(0, x - rx), min(w, x + rx + 1)
+            a00 = a01 = a02 = a11 = a12 = a22 = r0 = r1 = r2 = cnt = 0.0
+            for xx in range(xa, xb):
+                dx = float(xx - x)
+                k0 = C[0, xx]
+                k1 = C[1, xx]
+                k3 = C[3, xx]
+                a00 += k0
+                a01 += dx * k0
+                a11 += dx * dx * k0
+                a02 += k1
+                a12 += dx * k1
+                a22 += C[2, xx]
+                r0 += k3
+                r1 += dx * k3
+                r2 += C[4, xx]
+                cnt += C[5, xx]
+            # take out the neighbours of another surface
             t0 = xa - x + rx
-            for yy in range(max(0, y - ry), min(h, y + ry + 1)):
-                dy = float(yy - y)
-                s0 = s1 = s2 = v0 = v1 = 0.0
-                drow = d[yy, xa:xb]
-                wrow = wt[yy, xa:xb]
+            for yy in range(a, b + 1):
+                drow = dq[yy, xa:xb]
                 for i in range(xb - xa):
-                    v = drow[i] - c
-                    q = wrow[i]
-                    use = (abs(v) <= thr[t0 + i]) & (q > 0)  # NaN fails the test
-                    # branch-free (near edges the test is unpredictable)
-                    q = q if use else 0.0
-                    v = v if use else 0.0
-                    dx = float(xa + i - x)
-                    qx = q * dx
-                    cnt += use
-                    s0 += q
-                    s1 += qx
-                    s2 += qx * dx
-                    v0 += q * v
-                    v1 += qx * v
-                a00 += s0
-                a01 += s1
-                a02 += dy * s0
-                a11 += s2
-                a12 += dy * s1
-                a22 += dy * dy * s0
-                r0 += v0
-                r1 += v1
-                r2 += dy * v0
-            if cnt == 0:
+                    v = drow[i]
+                    if abs(v - c) > thr[t0 + i]:  # NaN (not usable): false
+                        q = np.float64(wt[yy, xa + i])
+                        dx = float(xa + i - x)
+                        dy = float(yy - y)
+                        qx = q * dx
+                        qy = q * dy
+                        vv = v - c0
+                        a00 -= q
+                        a01 -= qx
+                        a02 -= qy
+                        a11 -= qx * dx
+                        a12 -= qx * dy
+                        a22 -= qy * dy
+                        r0 -= q * vv
+                        r1 -= qx * vv
+                        r2 -= qy * vv
+                        cnt -= 1.0
+            if cnt < 0.5:
                 continue
+            # the right-hand sides of the data relative to the centre (better conditioned)
+            e = c - c0
+            r0 -= e * a00
+            r1 -= e * a01
+            r2 -= e * a02
             out[y, x] = c + r0 / a00
-            if cnt < 9:  # too few for a plane: the weighted mean
+            if cnt < 8.5:  # too few for a plane: the weighted mean
                 continue
-            # Cholesky solve of the 3x3 normal equations; singular (a line of data): the mean
-            lim = 1e-9 * a00
-            l00 = np.sqrt(a00)
-            i0 = 1.0 / l00
-            l10 = a01 * i0
-            s = a11 - l10 * l10
-            if s <= lim:
+            # the centre value by Cramer's rule: no square roots or chained divisions on the path;
+            # singular (a line of data): the mean.  The tests are Cholesky's pivots s1 = m2 / a00 and
+            # s2 = det / m2 against 1e-9 a00, on the leading minors
+            m2 = a00 * a11 - a01 * a01
+            if m2 <= 1e-9 * a00 * a00:
                 continue
-            l11 = np.sqrt(s)
-            i1 = 1.0 / l11
-            l20 = a02 * i0
-            l21 = (a12 - l20 * l10) * i1
-            s = a22 - l20 * l20 - l21 * l21
-            if s <= lim:
+            c00 = a11 * a22 - a12 * a12
+            c01 = a02 * a12 - a01 * a22
+            c02 = a01 * a12 - a02 * a11
+            det = a00 * c00 + a01 * c01 + a02 * c02
+            if det <= 1e-9 * a00 * m2:
                 continue
-            i2 = 1.0 / np.sqrt(s)
-            z0 = r0 * i0
-            z1 = (r1 - l10 * z0) * i1
-            z2 = (r2 - l20 * z0 - l21 * z1) * i2
-            b2 = z2 * i2
-            b1 = (z1 - l21 * b2) * i1
-            out[y, x] = c + (z0 - l10 * b1 - l20 * b2) * i0
+            out[y, x] = c + (c00 * r0 + c01 * r1 + c02 * r2) / det
     return out
 
 
@@ -577,17 +678,19 @@ def smooth_disparity(disparity: np.ndarray, weight: np.ndarray, radius_px: tuple
     # equations well conditioned, so float32 correlations (twice as fast) lose no precision
     c0 = _finite_mean(d)
     jump = np.empty(d.shape, np.bool_)
-    q = np.empty(d.shape, np.float32)
-    qv = np.empty(d.shape, np.float32)
+    # q, qv with r0 zero rows above and below: the fit reads rows y - ry .. y + ry without tests
+    r0 = max(ry, 6)
+    qp = np.zeros((d.shape[0] + 2 * r0, d.shape[1]), np.float32)
+    qvp = np.zeros_like(qp)
     wt32 = np.asarray(weight, np.float32)
-    _prep_kernel(d, wt32, float(edge_px), c0, jump, q, qv)
+    _prep_kernel(d, wt32, float(edge_px), c0, jump, qp[r0:r0 + d.shape[0]], qvp[r0:r0 + d.shape[0]])
     sx, sy = 1.0 / max(rx, 1), 1.0 / max(ry, 1)
     exps = _EXPS[:3] if order == 1 else _EXPS
     need = sorted({(ea[0] + eb[0], ea[1] + eb[1]) for ea in exps for eb in exps})
     idx = np.array([[need.index((ea[0] + eb[0], ea[1] + eb[1])) for eb in exps] for ea in exps], np.int64)
     # the Cholesky pivots scale with the squared basis scale: the same singularity test as unscaled
     piv = np.array([(sx ** e[0] * sy ** e[1]) ** 2 for e in exps], np.float64) * 1e-6
-    _fit_kernel(q, qv, valid, ry, rx, sx, sy, np.array(need, np.int64), np.array(exps, np.int64), idx, piv, c0, out)
+    _fit_kernel(qp, qvp, r0, valid, ry, rx, sx, sy, np.array(need, np.int64), np.array(exps, np.int64), idx, piv, c0, out)
     # where the window straddles a depth edge the fit drifts from the data: refit those pixels with
     # the edge-aware kernel, which drops neighbours of another surface
     near_jump = cv2.dilate(jump.astype(np.uint8), np.ones((2 * ry + 1, 2 * rx + 1), np.uint8)).astype(bool)
@@ -595,7 +698,7 @@ def smooth_disparity(disparity: np.ndarray, weight: np.ndarray, radius_px: tuple
     if todo.any():
         # a plane on a smaller window there: on a window cut by the edge a quadric extrapolates and
         # amplifies noise, and a surface edge calls for a shorter reach
-        _refit_plane(d, wt32, todo, ry // 2 + 1, rx // 2 + 1, float(edge_px), out)
+        _refit_plane(d, wt32, todo, ry // 2 + 1, rx // 2 + 1, float(edge_px), c0, out)
     return out
 
 
@@ -615,41 +718,47 @@ def _smooth_unweighted(d, valid, jump, weight, ry, rx, edge_px, order):
         out[full] = total[full]
     todo = valid & ~full
     if todo.any():
-        _refit_plane(d, weight, todo, ry, rx, float(edge_px), out)
+        _refit_plane(d, weight, todo, ry, rx, float(edge_px), _finite_mean(d), out)
     return out
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _row6(m, x0, x1, piv, b6):
+def _row6(m, rows, x0, x1, piv, b6):
     # Cholesky solve of the 6x6 normal equations of each pixel of a row span, written out and
-    # branch-free so that LLVM vectorises the loop; m : (27, W) the 21 upper-triangle moments then
-    # the 6 right-hand sides.  b6 gets the fitted centre value b0, NaN when a pivot is at or below
+    # branch-free so that LLVM vectorises the loop; m : (27, W) the moments, rows : (21,) the row of m
+    # holding each upper-triangle entry, rows 21 .. 26 of m the 6 right-hand sides.  b6 gets the
+    # fitted centre value b0, NaN when a pivot is at or below
     # its limit (the caller then drops parameters)
     # float32 throughout (m, piv, b6): twice the lanes, and shorter sqrt / division latencies
     one = np.float32(1.0)
     nan = np.float32(np.nan)
+    # the rows of the 21 entries, read once (repeated moments are not copied: they share a row)
+    q0, q1, q2, q3, q4, q5, q6, q7, q8, q9, q10 = rows[0], rows[1], rows[2], rows[3], rows[4], rows[5], rows[6], rows[7], \
+        rows[8], rows[9], rows[10]
+    q11, q12, q13, q14, q15, q16, q17, q18, q19, q20 = rows[11], rows[12], rows[13], rows[14], rows[15], rows[16], \
+        rows[17], rows[18], rows[19], rows[20]
     for x in range(x0, x1):
-        a00 = m[0, x]
-        a01 = m[1, x]
-        a02 = m[2, x]
-        a03 = m[3, x]
-        a04 = m[4, x]
-        a05 = m[5, x]
-        a11 = m[6, x]
-        a12 = m[7, x]
-        a13 = m[8, x]
-        a14 = m[9, x]
-        a15 = m[10, x]
-        a22 = m[11, x]
-        a23 = m[12, x]
-        a24 = m[13, x]
-        a25 = m[14, x]
-        a33 = m[15, x]
-        a34 = m[16, x]
-        a35 = m[17, x]
-        a44 = m[18, x]
-        a45 = m[19, x]
-        a55 = m[20, x]
+        a00 = m[q0, x]
+        a01 = m[q1, x]
+        a02 = m[q2, x]
+        a03 = m[q3, x]
+        a04 = m[q4, x]
+        a05 = m[q5, x]
+        a11 = m[q6, x]
+        a12 = m[q7, x]
+        a13 = m[q8, x]
+        a14 = m[q9, x]
+        a15 = m[q10, x]
+        a22 = m[q11, x]
+        a23 = m[q12, x]
+        a24 = m[q13, x]
+        a25 = m[q14, x]
+        a33 = m[q15, x]
+        a34 = m[q16, x]
+        a35 = m[q17, x]
+        a44 = m[q18, x]
+        a45 = m[q19, x]
+        a55 = m[q20, x]
         r0 = m[21, x]
         r1 = m[22, x]
         r2 = m[23, x]
@@ -712,12 +821,171 @@ def _row6(m, x0, x1, piv, b6):
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _fit_kernel(q, qv, valid, ry, rx, sx, sy, need, exps, idx, piv, c0, out):
+def _col_taps6(src, r0, y, c0x, c1x, k, dst, p, nout):
+    # column correlations of rows y - 6 .. y + 6 of src (r0 zero rows above the image) with the taps
+    # k[b, u] (row offset u, even in u for even b), written, not added, to dst[b, p + x]; a fixed
+    # tap count, so the loop over x is one vectorised pass (taps past the radius are zero)
+    k00, k01, k02, k03, k04, k05, k06 = k[0, 0], k[0, 1], k[0, 2], k[0, 3], k[0, 4], k[0, 5], k[0, 6]
+    k11, k12, k13, k14, k15, k16 = k[1, 1], k[1, 2], k[1, 3], k[1, 4], k[1, 5], k[1, 6]
+    k20, k21, k22, k23, k24, k25, k26 = k[2, 0], k[2, 1], k[2, 2], k[2, 3], k[2, 4], k[2, 5], k[2, 6]
+    k31, k32, k33, k34, k35, k36 = k[3, 1], k[3, 2], k[3, 3], k[3, 4], k[3, 5], k[3, 6]
+    k40, k41, k42, k43, k44, k45, k46 = k[4, 0], k[4, 1], k[4, 2], k[4, 3], k[4, 4], k[4, 5], k[4, 6]
+    n = c1x - c0x
+    c = src[r0 + y, c0x:c1x]
+    p1 = src[r0 + y + 1, c0x:c1x]
+    m1 = src[r0 + y - 1, c0x:c1x]
+    p2 = src[r0 + y + 2, c0x:c1x]
+    m2 = src[r0 + y - 2, c0x:c1x]
+    p3 = src[r0 + y + 3, c0x:c1x]
+    m3 = src[r0 + y - 3, c0x:c1x]
+    p4 = src[r0 + y + 4, c0x:c1x]
+    m4 = src[r0 + y - 4, c0x:c1x]
+    p5 = src[r0 + y + 5, c0x:c1x]
+    m5 = src[r0 + y - 5, c0x:c1x]
+    p6 = src[r0 + y + 6, c0x:c1x]
+    m6 = src[r0 + y - 6, c0x:c1x]
+    if nout == 3:
+        d0 = dst[0, p + c0x:p + c1x]
+        d1 = dst[1, p + c0x:p + c1x]
+        d2 = dst[2, p + c0x:p + c1x]
+        for x in range(n):
+            e1 = p1[x] + m1[x]
+            o1 = p1[x] - m1[x]
+            e2 = p2[x] + m2[x]
+            o2 = p2[x] - m2[x]
+            e3 = p3[x] + m3[x]
+            o3 = p3[x] - m3[x]
+            e4 = p4[x] + m4[x]
+            o4 = p4[x] - m4[x]
+            e5 = p5[x] + m5[x]
+            o5 = p5[x] - m5[x]
+            e6 = p6[x] + m6[x]
+            o6 = p6[x] - m6[x]
+            d0[x] = k00 * c[x] + k01 * e1 + k02 * e2 + k03 * e3 + k04 * e4 + k05 * e5 + k06 * e6
+            d1[x] = k11 * o1 + k12 * o2 + k13 * o3 + k14 * o4 + k15 * o5 + k16 * o6
+            d2[x] = k20 * c[x] + k21 * e1 + k22 * e2 + k23 * e3 + k24 * e4 + k25 * e5 + k26 * e6
+    else:
+        d0 = dst[0, p + c0x:p + c1x]
+        d1 = dst[1, p + c0x:p + c1x]
+        d2 = dst[2, p + c0x:p + c1x]
+        d3 = dst[3, p + c0x:p + c1x]
+        d4 = dst[4, p + c0x:p + c1x]
+        for x in range(n):
+            e1 = p1[x] + m1[x]
+            o1 = p1[x] - m1[x]
+            e2 = p2[x] + m2[x]
+            o2 = p2[x] - m2[x]
+            e3 = p3[x] + m3[x]
+            o3 = p3[x] - m3[x]
+            e4 = p4[x] + m4[x]
+            o4 = p4[x] - m4[x]
+            e5 = p5[x] + m5[x]
+            o5 = p5[x] - m5[x]
+            e6 = p6[x] + m6[x]
+            o6 = p6[x] - m6[x]
+            d0[x] = k00 * c[x] + k01 * e1 + k02 * e2 + k03 * e3 + k04 * e4 + k05 * e5 + k06 * e6
+            d1[x] = k11 * o1 + k12 * o2 + k13 * o3 + k14 * o4 + k15 * o5 + k16 * o6
+            d2[x] = k20 * c[x] + k21 * e1 + k22 * e2 + k23 * e3 + k24 * e4 + k25 * e5 + k26 * e6
+            d3[x] = k31 * o1 + k32 * o2 + k33 * o3 + k34 * o4 + k35 * o5 + k36 * o6
+            d4[x] = k40 * c[x] + k41 * e1 + k42 * e2 + k43 * e3 + k44 * e4 + k45 * e5 + k46 * e6
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _row_taps5(src, x0, x1, p, k, na, d0, d1, d2, d3, d4):
+    # row correlations of the padded column sums src (p zero columns before the image) at columns
+    # x - 5 .. x + 5 with the taps k[a, u], a = 0 .. na - 1, into d_a[x0:x1]; a fixed tap count
+    # (taps past the radius are zero) makes each loop over x one vectorised pass
+    k00, k01, k02, k03, k04, k05 = k[0, 0], k[0, 1], k[0, 2], k[0, 3], k[0, 4], k[0, 5]
+    k11, k12, k13, k14, k15 = k[1, 1], k[1, 2], k[1, 3], k[1, 4], k[1, 5]
+    k20, k21, k22, k23, k24, k25 = k[2, 0], k[2, 1], k[2, 2], k[2, 3], k[2, 4], k[2, 5]
+    k31, k32, k33, k34, k35 = k[3, 1], k[3, 2], k[3, 3], k[3, 4], k[3, 5]
+    k40, k41, k42, k43, k44, k45 = k[4, 0], k[4, 1], k[4, 2], k[4, 3], k[4, 4], k[4, 5]
+    s = src[p + x0 - 5:p + x1 + 5]
+    if na == 1:
+        for x in range(x1 - x0):
+            c = s[x + 5]
+            e1 = s[x + 5 + 1] + s[x + 5 - 1]
+            e2 = s[x + 5 + 2] + s[x + 5 - 2]
+            e3 = s[x + 5 + 3] + s[x + 5 - 3]
+            e4 = s[x + 5 + 4] + s[x + 5 - 4]
+            e5 = s[x + 5 + 5] + s[x + 5 - 5]
+            d0[x0 + x] = k00 * c + k01 * e1 + k02 * e2 + k03 * e3 + k04 * e4 + k05 * e5
+    elif na == 2:
+        for x in range(x1 - x0):
+            c = s[x + 5]
+            e1 = s[x + 5 + 1] + s[x + 5 - 1]
+            o1 = s[x + 5 + 1] - s[x + 5 - 1]
+            e2 = s[x + 5 + 2] + s[x + 5 - 2]
+            o2 = s[x + 5 + 2] - s[x + 5 - 2]
+            e3 = s[x + 5 + 3] + s[x + 5 - 3]
+            o3 = s[x + 5 + 3] - s[x + 5 - 3]
+            e4 = s[x + 5 + 4] + s[x + 5 - 4]
+            o4 = s[x + 5 + 4] - s[x + 5 - 4]
+            e5 = s[x + 5 + 5] + s[x + 5 - 5]
+            o5 = s[x + 5 + 5] - s[x + 5 - 5]
+            d0[x0 + x] = k00 * c + k01 * e1 + k02 * e2 + k03 * e3 + k04 * e4 + k05 * e5
+            d1[x0 + x] = k11 * o1 + k12 * o2 + k13 * o3 + k14 * o4 + k15 * o5
+    elif na == 3:
+        for x in range(x1 - x0):
+            c = s[x + 5]
+            e1 = s[x + 5 + 1] + s[x + 5 - 1]
+            o1 = s[x + 5 + 1] - s[x + 5 - 1]
+            e2 = s[x + 5 + 2] + s[x + 5 - 2]
+            o2 = s[x + 5 + 2] - s[x + 5 - 2]
+            e3 = s[x + 5 + 3] + s[x + 5 - 3]
+            o3 = s[x + 5 + 3] - s[x + 5 - 3]
+            e4 = s[x + 5 + 4] + s[x + 5 - 4]
+            o4 = s[x + 5 + 4] - s[x + 5 - 4]
+            e5 = s[x + 5 + 5] + s[x + 5 - 5]
+            o5 = s[x + 5 + 5] - s[x + 5 - 5]
+            d0[x0 + x] = k00 * c + k01 * e1 + k02 * e2 + k03 * e3 + k04 * e4 + k05 * e5
+            d1[x0 + x] = k11 * o1 + k12 * o2 + k13 * o3 + k14 * o4 + k15 * o5
+            d2[x0 + x] = k20 * c + k21 * e1 + k22 * e2 + k23 * e3 + k24 * e4 + k25 * e5
+    elif na == 4:
+        for x in range(x1 - x0):
+            c = s[x + 5]
+            e1 = s[x + 5 + 1] + s[x + 5 - 1]
+            o1 = s[x + 5 + 1] - s[x + 5 - 1]
+            e2 = s[x + 5 + 2] + s[x + 5 - 2]
+            o2 = s[x + 5 + 2] - s[x + 5 - 2]
+            e3 = s[x + 5 + 3] + s[x + 5 - 3]
+            o3 = s[x + 5 + 3] - s[x + 5 - 3]
+            e4 = s[x + 5 + 4] + s[x + 5 - 4]
+            o4 = s[x + 5 + 4] - s[x + 5 - 4]
+            e5 = s[x + 5 + 5] + s[x + 5 - 5]
+            o5 = s[x + 5 + 5] - s[x + 5 - 5]
+            d0[x0 + x] = k00 * c + k01 * e1 + k02 * e2 + k03 * e3 + k04 * e4 + k05 * e5
+            d1[x0 + x] = k11 * o1 + k12 * o2 + k13 * o3 + k14 * o4 + k15 * o5
+            d2[x0 + x] = k20 * c + k21 * e1 + k22 * e2 + k23 * e3 + k24 * e4 + k25 * e5
+            d3[x0 + x] = k31 * o1 + k32 * o2 + k33 * o3 + k34 * o4 + k35 * o5
+    else:
+        for x in range(x1 - x0):
+            c = s[x + 5]
+            e1 = s[x + 5 + 1] + s[x + 5 - 1]
+            o1 = s[x + 5 + 1] - s[x + 5 - 1]
+            e2 = s[x + 5 + 2] + s[x + 5 - 2]
+            o2 = s[x + 5 + 2] - s[x + 5 - 2]
+            e3 = s[x + 5 + 3] + s[x + 5 - 3]
+            o3 = s[x + 5 + 3] - s[x + 5 - 3]
+            e4 = s[x + 5 + 4] + s[x + 5 - 4]
+            o4 = s[x + 5 + 4] - s[x + 5 - 4]
+            e5 = s[x + 5 + 5] + s[x + 5 - 5]
+            o5 = s[x + 5 + 5] - s[x + 5 - 5]
+            d0[x0 + x] = k00 * c + k01 * e1 + k02 * e2 + k03 * e3 + k04 * e4 + k05 * e5
+            d1[x0 + x] = k11 * o1 + k12 * o2 + k13 * o3 + k14 * o4 + k15 * o5
+            d2[x0 + x] = k20 * c + k21 * e1 + k22 * e2 + k23 * e3 + k24 * e4 + k25 * e5
+            d3[x0 + x] = k31 * o1 + k32 * o2 + k33 * o3 + k34 * o4 + k35 * o5
+            d4[x0 + x] = k40 * c + k41 * e1 + k42 * e2 + k43 * e3 + k44 * e4 + k45 * e5
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _fit_kernel(qp, qvp, r0, valid, ry, rx, sx, sy, need, exps, idx, piv, c0, out):
     # the weighted local-polynomial fit of every valid pixel, row by row: the window moments
     # sum_w q u^a v^b (need) and sum_w q (d - c0) u^a v^b (exps) as separable correlations (along
     # columns with v^b, then along rows with u^a, u = dx * sx, v = dy * sy), kept for one row only
-    # (in cache), then the normal equations solved; zero outside the image (constant border)
-    h, w = q.shape
+    # (in cache), then the normal equations solved; zero outside the image (constant border).
+    # qp, qvp : q and q (d - c0) with r0 >= max(ry, 6) zero rows above and below the image
+    h, w = valid.shape
     nb = exps.shape[0]
     nm = need.shape[0]
     ncb = 0
@@ -734,14 +1002,24 @@ def _fit_kernel(q, qv, valid, ry, rx, sx, sy, need, exps, idx, piv, c0, out):
     for aa in range(5):
         for t in range(2 * rx + 1):
             kx[aa, t] = ((t - rx) * sx) ** aa
-    pw = w + 2 * rx
+    # radii up to (6, 5), the usual ones: every correlation is one pass over the row with a fixed
+    # tap count (zero taps past the radius), far fewer loads and stores than a pass per tap
+    fused = ry <= 6 and rx <= 5
+    kyf = np.zeros((5, 7), np.float32)
+    kxf = np.zeros((5, 6), np.float32)
+    for bb in range(5):
+        for u in range(ry + 1):
+            kyf[bb, u] = (u * sy) ** bb
+        for u in range(rx + 1):
+            kxf[bb, u] = (u * sx) ** bb
+    pc = max(rx, 5)
+    pw = w + 2 * pc
     # float32 sums (twice the lanes of float64): the data are centred and the coordinates scaled
-    colq = np.zeros((ncb, pw), np.float32)  # column sums, padded by rx zeros on both sides
-    colv = np.zeros((nvb, pw), np.float32)
-    zrow = np.zeros(w, np.float32)
+    colq = np.zeros((5, pw), np.float32)  # column sums, padded by pc zeros on both sides
+    colv = np.zeros((3, pw), np.float32)
     # the row's moments and right-hand sides, laid out as _row6 takes them (the 21 upper-triangle
     # entries, then the 6 right-hand sides): each distinct moment computed once into its first
-    # entry (home), the repeated entries copied
+    # entry (home), which the repeated entries read (rows6)
     buf = np.empty((27, w), np.float32)
     b6 = np.empty(w, np.float32)
     piv32 = (piv * 100.0).astype(np.float32)  # float32 rounding: marginal pivots go to the float64 solve
@@ -758,6 +1036,20 @@ def _fit_kernel(q, qv, valid, ry, rx, sx, sy, need, exps, idx, piv, c0, out):
                     home[idx[i, j]] = k
                 k += 1
         rrow = np.arange(21, 27)
+    rows6 = np.empty(21, np.int64)  # the buf row of each upper-triangle entry (its moment's home)
+    for i in range(21):
+        rows6[i] = home[pair[i]] if nb == 6 else 0
+    # each column sum (q v^b: source b, qv v^b: source 5 + b) feeds the moments u^a of a = 0 .. na - 1,
+    # buf rows dest[source, a]
+    dest = np.zeros((8, 5), np.int64)
+    na = np.zeros(8, np.int64)
+    for i in range(nm + nb):
+        if i < nm:
+            src_i, aa, row = need[i, 1], need[i, 0], home[i]
+        else:
+            src_i, aa, row = 5 + exps[i - nm, 1], exps[i - nm, 0], rrow[i - nm]
+        dest[src_i, aa] = row
+        na[src_i] = max(na[src_i], aa + 1)
     L = np.zeros((nb, nb))
     inv = np.zeros(nb)
     z = np.zeros(nb)
@@ -771,85 +1063,91 @@ def _fit_kernel(q, qv, valid, ry, rx, sx, sy, need, exps, idx, piv, c0, out):
             x1 -= 1
         if x1 <= x0:
             continue
-        # columns feeding the span [x0, x1): [c0x, c1x) of the image, padded index + rx
+        # columns feeding the span [x0, x1): [c0x, c1x) of the image, padded index + pc
         c0x, c1x = max(0, x0 - rx), min(w, x1 + rx)
-        for bb in range(ncb):
-            for x in range(x0, x1 + 2 * rx):
-                colq[bb, x] = 0.0
-        for bb in range(nvb):
-            for x in range(x0, x1 + 2 * rx):
-                colv[bb, x] = 0.0
-        # the taps pair up symmetrically (v^b is even or odd in dy): rows y + u and y - u once per u
         n = c1x - c0x
-        qr = q[y, c0x:c1x]
-        vr = qv[y, c0x:c1x]
-        cr = colq[0, c0x + rx:c1x + rx]
-        for x in range(n):
-            cr[x] += qr[x]
-        cr = colv[0, c0x + rx:c1x + rx]
-        for x in range(n):
-            cr[x] += vr[x]
-        for u in range(1, ry + 1):
-            if y + u >= h and y - u < 0:
-                break
-            # slices indexed from 0 (no offsets): the loops vectorise; rows off the image are zero
-            qp = q[y + u, c0x:c1x] if y + u < h else zrow[c0x:c1x]
-            qm = q[y - u, c0x:c1x] if y - u >= 0 else zrow[c0x:c1x]
-            vp = qv[y + u, c0x:c1x] if y + u < h else zrow[c0x:c1x]
-            vm = qv[y - u, c0x:c1x] if y - u >= 0 else zrow[c0x:c1x]
+        if fused:
+            # written over [c0x, c1x); what the row pass reads beyond it is the zero padding
+            # outside the image or older finite sums under zero taps
+            _col_taps6(qp, r0, y, c0x, c1x, kyf, colq, pc, 3 if ncb <= 3 else 5)
+            _col_taps6(qvp, r0, y, c0x, c1x, kyf, colv, pc, 3)
+            for sidx in range(8):
+                if na[sidx] == 0:
+                    continue
+                src = colq[sidx] if sidx < 5 else colv[sidx - 5]
+                dr = dest[sidx]
+                _row_taps5(src, x0, x1, pc, kxf, na[sidx], buf[dr[0]], buf[dr[1]], buf[dr[2]], buf[dr[3]],
+                           buf[dr[4]])
+        else:
             for bb in range(ncb):
-                kk = ky[bb, ry + u]
-                cr = colq[bb, c0x + rx:c1x + rx]
-                if bb % 2 == 0:
-                    for x in range(n):
-                        cr[x] += kk * (qp[x] + qm[x])
-                else:
-                    for x in range(n):
-                        cr[x] += kk * (qp[x] - qm[x])
+                for x in range(x0 - rx + pc, x1 + rx + pc):
+                    colq[bb, x] = 0.0
             for bb in range(nvb):
-                kk = ky[bb, ry + u]
-                cr = colv[bb, c0x + rx:c1x + rx]
-                if bb % 2 == 0:
-                    for x in range(n):
-                        cr[x] += kk * (vp[x] + vm[x])
+                for x in range(x0 - rx + pc, x1 + rx + pc):
+                    colv[bb, x] = 0.0
+            # the taps pair up symmetrically (v^b is even or odd in dy): rows y + u and y - u once per u
+            qr = qp[r0 + y, c0x:c1x]
+            vr = qvp[r0 + y, c0x:c1x]
+            cr = colq[0, c0x + pc:c1x + pc]
+            for x in range(n):
+                cr[x] += qr[x]
+            cr = colv[0, c0x + pc:c1x + pc]
+            for x in range(n):
+                cr[x] += vr[x]
+            for u in range(1, ry + 1):
+                # slices indexed from 0 (no offsets): the loops vectorise; rows off the image are zero
+                qpl = qp[r0 + y + u, c0x:c1x]
+                qm = qp[r0 + y - u, c0x:c1x]
+                vp = qvp[r0 + y + u, c0x:c1x]
+                vm = qvp[r0 + y - u, c0x:c1x]
+                for bb in range(ncb):
+                    kk = ky[bb, ry + u]
+                    cr = colq[bb, c0x + pc:c1x + pc]
+                    if bb % 2 == 0:
+                        for x in range(n):
+                            cr[x] += kk * (qpl[x] + qm[x])
+                    else:
+                        for x in range(n):
+                            cr[x] += kk * (qpl[x] - qm[x])
+                for bb in range(nvb):
+                    kk = ky[bb, ry + u]
+                    cr = colv[bb, c0x + pc:c1x + pc]
+                    if bb % 2 == 0:
+                        for x in range(n):
+                            cr[x] += kk * (vp[x] + vm[x])
+                    else:
+                        for x in range(n):
+                            cr[x] += kk * (vp[x] - vm[x])
+            for i in range(nm + nb):
+                if i < nm:
+                    dst = buf[home[i]]
+                    src = colq[need[i, 1]]
+                    aa = need[i, 0]
                 else:
-                    for x in range(n):
-                        cr[x] += kk * (vp[x] - vm[x])
-        for i in range(nm + nb):
-            if i < nm:
-                dst = buf[home[i]]
-                src = colq[need[i, 1]]
-                aa = need[i, 0]
-            else:
-                dst = buf[rrow[i - nm]]
-                src = colv[exps[i - nm, 1]]
-                aa = exps[i - nm, 0]
-            dst = dst[x0:x1]
-            m = x1 - x0
-            sc = src[x0 + rx:x1 + rx]
-            if aa == 0:
-                for x in range(m):
-                    dst[x] = sc[x]
-            else:
-                for x in range(m):
-                    dst[x] = 0.0
-            for u in range(1, rx + 1):
-                kk = kx[aa, rx + u]
-                sp = src[x0 + rx + u:x1 + rx + u]
-                sm = src[x0 + rx - u:x1 + rx - u]
-                if aa % 2 == 0:
+                    dst = buf[rrow[i - nm]]
+                    src = colv[exps[i - nm, 1]]
+                    aa = exps[i - nm, 0]
+                dst = dst[x0:x1]
+                m = x1 - x0
+                sc = src[x0 + pc:x1 + pc]
+                if aa == 0:
                     for x in range(m):
-                        dst[x] += kk * (sp[x] + sm[x])
+                        dst[x] = sc[x]
                 else:
                     for x in range(m):
-                        dst[x] += kk * (sp[x] - sm[x])
+                        dst[x] = 0.0
+                for u in range(1, rx + 1):
+                    kk = kx[aa, rx + u]
+                    sp = src[x0 + pc + u:x1 + pc + u]
+                    sm = src[x0 + pc - u:x1 + pc - u]
+                    if aa % 2 == 0:
+                        for x in range(m):
+                            dst[x] += kk * (sp[x] + sm[x])
+                    else:
+                        for x in range(m):
+                            dst[x] += kk * (sp[x] - sm[x])
         if nb == 6:
-            for i in range(21):
-                if home[pair[i]] != i:
-                    src = buf[home[pair[i]]]
-                    for x in range(x0, x1):
-                        buf[i, x] = src[x]
-            _row6(buf, x0, x1, piv32, b6)
+            _row6(buf, rows6, x0, x1, piv32, b6)
         for x in range(x0, x1):
             if not valid[y, x]:
                 continue

@@ -73,9 +73,22 @@ def _median_jump_kernel(d, mh, ml, d0, step, count, median_px, edge_px, core):
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _areas(lab, n):
+    # counted in runs: one increment per run of a label, not a dependent one per pixel
     area = np.zeros(n, np.int64)
-    for v in lab.ravel():
-        area[v] += 1
+    if lab.shape[1] == 0:
+        return area
+    for y in range(lab.shape[0]):
+        cur = lab[y, 0]
+        run = 0
+        for x in range(lab.shape[1]):
+            v = lab[y, x]
+            if v == cur:
+                run += 1
+            else:
+                area[cur] += run
+                cur = v
+                run = 1
+        area[cur] += run
     return area
 
 
@@ -190,6 +203,8 @@ def _fuse_kernel(valid, xyz_l, tex_l, disp_l, xyz_r, use_right, start, pts, cols
     h, w = valid.shape
     for y in numba.prange(h):
         n = start[y]
+        if start[y + 1] == n:
+            continue  # an empty row (most rows outside the face)
         for x in range(w):
             if not valid[y, x]:
                 continue

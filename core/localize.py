@@ -105,24 +105,29 @@ def _face_cascade():
     return None if c.empty() else c
 
 
-def detect_face(white: np.ndarray, work_width_px: int = 240, min_weight: float = 1.0) -> tuple[int, int, int, int] | None:
+def detect_face(white: np.ndarray, work_width_px: int = 200, min_weight: float = 1.0) -> tuple[int, int, int, int] | None:
     """Largest frontal face on a white image, (x0, y0, x1, y1) pixels, or None.
 
-    white : (H, W) grey image.  The detector runs on a copy scaled to ``work_width_px`` wide.
+    white : (H, W) grey image.  The detector runs on a copy scaled to ``work_width_px`` wide (200: an
+    integer factor of the usual widths, cv2's fast area path; still twice the 24 px window for a face
+    of 1/8 of the frame).
     min_weight : least cascade level weight (confidence) of a detection that is believed.
     """
     cascade = _face_cascade()
     if cascade is None:
         return None
     img = np.asarray(white)
-    if img.dtype == np.float32 and img.ndim == 2:
-        u8 = np.empty(img.shape, np.uint8)
-        _to_uint8(img, np.float32(max(float(img.max()), 1e-6)), u8)
-        img = u8
-    elif img.dtype != np.uint8:
-        img = np.clip(img / max(float(img.max()), 1e-6) * 255.0, 0, 255).astype(np.uint8)
     s = min(1.0, work_width_px / img.shape[1])
-    small = cv2.resize(img, None, fx=s, fy=s, interpolation=cv2.INTER_AREA) if s < 1 else img
+    if img.dtype == np.float32 and img.ndim == 2:
+        # averaged down first, then scaled to uint8: the conversion runs on the small copy only
+        top = np.float32(max(float(img.max()), 1e-6))
+        f = cv2.resize(img, None, fx=s, fy=s, interpolation=cv2.INTER_AREA) if s < 1 else img
+        small = np.empty(f.shape, np.uint8)
+        _to_uint8(f, top, small)
+    else:
+        if img.dtype != np.uint8:
+            img = np.clip(img / max(float(img.max()), 1e-6) * 255.0, 0, 255).astype(np.uint8)
+        small = cv2.resize(img, None, fx=s, fy=s, interpolation=cv2.INTER_AREA) if s < 1 else img
     small = cv2.equalizeHist(small)
     side = max(24, small.shape[1] // 8)  # a face nearer than 1/8 of the frame is not the subject
     faces, _, weights = cascade.detectMultiScale3(small, scaleFactor=1.15, minNeighbors=4, minSize=(side, side),

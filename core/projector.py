@@ -189,6 +189,32 @@ def fit_projector_model(direction: np.ndarray, point: np.ndarray, points: np.nda
                           n_fringes=int(len(centre)), q_range=(int(q.min()), int(q.max())))
 
 
+def refit_projector_model(model: ProjectorModel, points: np.ndarray, max_refine_points: int = 3000,
+                          max_order_rms: float = 0.06, min_points: int = 200) -> ProjectorModel:
+    """The pencil refined on a new frame's triangulated change-overs (each on the integer order the
+    pencil gives it): it follows the subject's depths and any drift of the rig.  The old pencil comes
+    back when there are fewer than ``min_points`` points near a plane or the refit holds them worse
+    than ``max_order_rms``."""
+    pts = np.asarray(points, np.float64)
+    pts = pts[np.isfinite(pts).all(axis=1)] if pts.ndim == 2 and pts.shape[1:] == (3,) else np.zeros((0, 3))
+    if len(pts) < min_points:
+        return model
+    pred = model.order(pts)
+    q_int = np.rint(pred)
+    near = np.flatnonzero(np.abs(pred - q_int) < 0.25)
+    if near.size < min_points:
+        return model
+    sel = near if near.size <= max_refine_points else near[np.linspace(0, near.size - 1, max_refine_points).astype(np.int64)]
+    d, P, e1, e2, coeffs = _refine(model.direction, model.point, model.coeffs, model.e1, pts[sel], q_int[sel])
+    v = pts[near] - P
+    res = _order_of_angle(np.arctan2(v @ e2, v @ e1), coeffs) - q_int[near]
+    rms = float(np.sqrt(np.mean(res ** 2)))
+    if not rms <= max_order_rms:
+        return model
+    return ProjectorModel(direction=d, point=P, e1=e1, e2=e2, coeffs=coeffs, order_rms=rms,
+                          n_fringes=int(np.unique(q_int[near]).size), q_range=(int(q_int[near].min()), int(q_int[near].max())))
+
+
 def _pencil(params, d0, u, w, P0, c1_ref):
     d = d0 + params[0] * u + params[1] * w
     d /= np.linalg.norm(d)

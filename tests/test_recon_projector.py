@@ -220,7 +220,15 @@ def test_later_frames_match_against_the_known_pencil(seed):
     frame = render(ar, ball, seed=seed + 10, albedo=_albedo)
     search = reconstruct_frame(ar.rig, frame, ReconstructionOptions(use_face=False))
     tracked = reconstruct_frame(ar.rig, frame, ReconstructionOptions(use_face=False), projector=first.projector)
-    assert not tracked.warnings and tracked.projector is first.projector
+    assert not tracked.warnings and tracked.projector is not None
+    # the pencil, refined on this frame, is still the projector's (and keeps the orders it had)
+    X = tracked.sparse.astype(np.float64)
+    q_fit = _world_model_orders(tracked, X)
+    slope, icpt = np.polyfit(_true_order(ar, X), q_fit, 1)
+    assert abs(abs(slope) - 1) < 2e-3
+    assert np.sqrt(np.mean((q_fit - slope * _true_order(ar, X) - icpt) ** 2)) < 0.02
+    pts = tracked.rectification.to_rect(X)
+    np.testing.assert_allclose(tracked.projector.order(pts), first.projector.order(pts), atol=0.1)
     for res in (search, tracked):
         d = np.abs(ball.distance(res.cloud.points.astype(np.float64)))
         assert np.sqrt(np.mean(d ** 2)) < 0.12 and np.mean(d > 1.0) < 0.001
@@ -261,3 +269,58 @@ def test_scan_reconstructor_tracks_the_pencil_and_recovers_from_a_jump():
             assert any("searching instead" in w for w in res.warnings)
         assert scan.pencil is not None
     assert scan.depth_mm[0] > 850  # the depths now followed the jump
+
+
+class _BallBeforeWall:
+    """A ball in front of a curved wall; the ball shadows the wall from the projector."""
+
+    def __init__(self, ball: Sphere, wall: Sphere):
+        self.ball, self.wall = ball, wall
+
+    def intersect(self, o, d):
+        Xa, na = self.ball.intersect(o, d)
+        Xb, nb = self.wall.intersect(o, d)
+        ta = np.where(np.isfinite(Xa[..., 2]), np.linalg.norm(Xa - o, axis=-1), np.inf)
+        tb = np.where(np.isfinite(Xb[..., 2]), np.linalg.norm(Xb - o, axis=-1), np.inf)
+        front = (ta <= tb)[..., None]
+        return np.where(front, Xa, Xb), np.where(front, na, nb)
+
+    def shadowed(self, X, centre):
+        v = centre - X
+        dist = np.linalg.norm(v, axis=-1)
+        d = v / np.where(dist > 0, dist, 1.0)[..., None]
+        Xa, _ = self.ball.intersect(X + 1e-3 * d, d)
+        ta = np.linalg.norm(Xa - X, axis=-1)
+        return np.isfinite(ta) & (ta < dist) & (self.ball.distance(X) > 1e-3)
+
+    def distance(self, X):
+        return np.minimum(np.abs(self.ball.distance(X)), np.abs(self.wall.distance(X)))
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_tracked_pencil_on_a_ball_before_a_wall(seed):
+    # each camera sees a crescent of wall beside the ball that the other cannot; the pencil comes from
+    # an earlier frame of another subject (a lone ball nearer the rig)
+    ar = make_rig(size=(480, 360), period_cam_px=11.0 + 2 * seed)
+    pencil = reconstruct_frame(ar.rig, render(ar, Sphere(np.array([30.0, 0.0, 700.0]), 75.0), seed=5, albedo=_albedo),
+                               ReconstructionOptions(use_face=False)).projector
+    scene = _BallBeforeWall(Sphere(np.array([90.0 + 10 * seed, 0.0, 660.0]), 45.0),
+                            Sphere(np.array([30.0 * seed, 0.0, 1130.0]), 350.0))
+    frame = render(ar, scene, seed=seed, albedo=_albedo)
+    stereo = reconstruct_frame(ar.rig, frame, ReconstructionOptions(use_face=False, single_view=False), projector=pencil)
+    both = reconstruct_frame(ar.rig, frame, ReconstructionOptions(use_face=False), projector=pencil)
+    assert not both.warnings
+    for res in (stereo, both):
+        d = scene.distance(res.cloud.points.astype(np.float64))
+        assert np.mean(d > 1.0) < 0.008 and np.mean(d > 2.0) < 0.003
+        # the ball itself is found (the search matcher can lose a small subject well before its background)
+        assert np.count_nonzero(np.abs(scene.ball.distance(res.cloud.points.astype(np.float64))) < 1.0) > 4000
+    assert len(both.cloud) > len(stereo.cloud) + 1000
+    for cam in ("left", "right"):
+        m = both.maps[cam]
+        added = m.valid & ~stereo.maps[cam].valid
+        e = scene.distance(m.xyz[added].astype(np.float64))
+        e0 = scene.distance(stereo.maps[cam].xyz[stereo.maps[cam].valid].astype(np.float64))
+        # one camera and the projector (a shorter baseline than the pair's), on the far wall, in short
+        # runs beside the ball: at 480x360 and 1 m a disparity error of 0.1 px is already 1 mm
+        assert added.sum() > 800 and np.median(e) < min(0.35, 3 * np.median(e0)) and np.mean(e > 1.0) < 0.25, cam
