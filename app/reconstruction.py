@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 
 from .core.axis import ProjectorAxis, estimate_axis, link_fringe_curves
-from .core.dense import DenseOptions, half_period_phase, match_dense, smooth_disparity
+from .core.dense import DenseOptions, HalfPeriodPhase, half_period_phase, match_dense, smooth_disparity
 from .core.fringes import find_crossings, fringe_maps, sine_lut_from_response
 from .core.fusion import fuse_maps, left_right_consistent, remove_outliers
 from .core.localize import detect_face, finite_box, keep_rows, modulation_mask, region_from
@@ -319,10 +319,26 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
             match, projector = None, None
         else:
             row_match = match
+    do = o.dense_options
+
+    def phases() -> dict[str, HalfPeriodPhase]:
+        return {c: half_period_phase(fms[c].sine, cross[c], do, fms[c].modulation, o.min_modulation)
+                for c in ("left", "right")}
+
+    ph_early = None
     if match is None:
-        match, row_match = match_crossings(cross["left"], cross["right"], fms["left"].white, fms["right"].white, mo,
-                                           coarse_rows=o.coarse_rows,
-                                           masks=(regions["left"].mask, regions["right"].mask), with_row_matches=True)
+        # the search runs on this thread alone: the intra-fringe phases (they need no match) meanwhile
+        # on the pool's
+        if nt >= 2 and o.dense:
+            ph_early = _pool().submit(phases)
+        try:
+            match, row_match = match_crossings(cross["left"], cross["right"], fms["left"].white, fms["right"].white,
+                                               mo, coarse_rows=o.coarse_rows,
+                                               masks=(regions["left"].mask, regions["right"].mask),
+                                               with_row_matches=True)
+        finally:
+            if ph_early is not None:
+                wait([ph_early])  # never leave the pool's work running behind an error
     clock.lap("matching")
     ok = match >= 0
     if ok.sum() < 10:
@@ -368,8 +384,10 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
                            axis, clock.ms, warnings, rect)
 
     # --- dense: intra-fringe phase, matched both ways, smoothed, triangulated
-    do = o.dense_options
-    ph = per_view(lambda c: half_period_phase(fms[c].sine, cross[c], do, fms[c].modulation, o.min_modulation))
+    if ph_early is not None:
+        ph = ph_early.result()
+    else:
+        ph = per_view(lambda c: half_period_phase(fms[c].sine, cross[c], do, fms[c].modulation, o.min_modulation))
     clock.lap("dense_phase")
     single = {}
     if orders:
