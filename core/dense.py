@@ -821,164 +821,6 @@ def _row6(m, rows, x0, x1, piv, b6):
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _col_taps6(src, r0, y, c0x, c1x, k, dst, p, nout):
-    # column correlations of rows y - 6 .. y + 6 of src (r0 zero rows above the image) with the taps
-    # k[b, u] (row offset u, even in u for even b), written, not added, to dst[b, p + x]; a fixed
-    # tap count, so the loop over x is one vectorised pass (taps past the radius are zero)
-    k00, k01, k02, k03, k04, k05, k06 = k[0, 0], k[0, 1], k[0, 2], k[0, 3], k[0, 4], k[0, 5], k[0, 6]
-    k11, k12, k13, k14, k15, k16 = k[1, 1], k[1, 2], k[1, 3], k[1, 4], k[1, 5], k[1, 6]
-    k20, k21, k22, k23, k24, k25, k26 = k[2, 0], k[2, 1], k[2, 2], k[2, 3], k[2, 4], k[2, 5], k[2, 6]
-    k31, k32, k33, k34, k35, k36 = k[3, 1], k[3, 2], k[3, 3], k[3, 4], k[3, 5], k[3, 6]
-    k40, k41, k42, k43, k44, k45, k46 = k[4, 0], k[4, 1], k[4, 2], k[4, 3], k[4, 4], k[4, 5], k[4, 6]
-    n = c1x - c0x
-    c = src[r0 + y, c0x:c1x]
-    p1 = src[r0 + y + 1, c0x:c1x]
-    m1 = src[r0 + y - 1, c0x:c1x]
-    p2 = src[r0 + y + 2, c0x:c1x]
-    m2 = src[r0 + y - 2, c0x:c1x]
-    p3 = src[r0 + y + 3, c0x:c1x]
-    m3 = src[r0 + y - 3, c0x:c1x]
-    p4 = src[r0 + y + 4, c0x:c1x]
-    m4 = src[r0 + y - 4, c0x:c1x]
-    p5 = src[r0 + y + 5, c0x:c1x]
-    m5 = src[r0 + y - 5, c0x:c1x]
-    p6 = src[r0 + y + 6, c0x:c1x]
-    m6 = src[r0 + y - 6, c0x:c1x]
-    if nout == 3:
-        d0 = dst[0, p + c0x:p + c1x]
-        d1 = dst[1, p + c0x:p + c1x]
-        d2 = dst[2, p + c0x:p + c1x]
-        for x in range(n):
-            e1 = p1[x] + m1[x]
-            o1 = p1[x] - m1[x]
-            e2 = p2[x] + m2[x]
-            o2 = p2[x] - m2[x]
-            e3 = p3[x] + m3[x]
-            o3 = p3[x] - m3[x]
-            e4 = p4[x] + m4[x]
-            o4 = p4[x] - m4[x]
-            e5 = p5[x] + m5[x]
-            o5 = p5[x] - m5[x]
-            e6 = p6[x] + m6[x]
-            o6 = p6[x] - m6[x]
-            d0[x] = k00 * c[x] + k01 * e1 + k02 * e2 + k03 * e3 + k04 * e4 + k05 * e5 + k06 * e6
-            d1[x] = k11 * o1 + k12 * o2 + k13 * o3 + k14 * o4 + k15 * o5 + k16 * o6
-            d2[x] = k20 * c[x] + k21 * e1 + k22 * e2 + k23 * e3 + k24 * e4 + k25 * e5 + k26 * e6
-    else:
-        d0 = dst[0, p + c0x:p + c1x]
-        d1 = dst[1, p + c0x:p + c1x]
-        d2 = dst[2, p + c0x:p + c1x]
-        d3 = dst[3, p + c0x:p + c1x]
-        d4 = dst[4, p + c0x:p + c1x]
-        for x in range(n):
-            e1 = p1[x] + m1[x]
-            o1 = p1[x] - m1[x]
-            e2 = p2[x] + m2[x]
-            o2 = p2[x] - m2[x]
-            e3 = p3[x] + m3[x]
-            o3 = p3[x] - m3[x]
-            e4 = p4[x] + m4[x]
-            o4 = p4[x] - m4[x]
-            e5 = p5[x] + m5[x]
-            o5 = p5[x] - m5[x]
-            e6 = p6[x] + m6[x]
-            o6 = p6[x] - m6[x]
-            d0[x] = k00 * c[x] + k01 * e1 + k02 * e2 + k03 * e3 + k04 * e4 + k05 * e5 + k06 * e6
-            d1[x] = k11 * o1 + k12 * o2 + k13 * o3 + k14 * o4 + k15 * o5 + k16 * o6
-            d2[x] = k20 * c[x] + k21 * e1 + k22 * e2 + k23 * e3 + k24 * e4 + k25 * e5 + k26 * e6
-            d3[x] = k31 * o1 + k32 * o2 + k33 * o3 + k34 * o4 + k35 * o5 + k36 * o6
-            d4[x] = k40 * c[x] + k41 * e1 + k42 * e2 + k43 * e3 + k44 * e4 + k45 * e5 + k46 * e6
-
-
-@numba.njit(cache=True, nogil=True, error_model="numpy")
-def _row_taps5(src, x0, x1, p, k, na, d0, d1, d2, d3, d4):
-    # row correlations of the padded column sums src (p zero columns before the image) at columns
-    # x - 5 .. x + 5 with the taps k[a, u], a = 0 .. na - 1, into d_a[x0:x1]; a fixed tap count
-    # (taps past the radius are zero) makes each loop over x one vectorised pass
-    k00, k01, k02, k03, k04, k05 = k[0, 0], k[0, 1], k[0, 2], k[0, 3], k[0, 4], k[0, 5]
-    k11, k12, k13, k14, k15 = k[1, 1], k[1, 2], k[1, 3], k[1, 4], k[1, 5]
-    k20, k21, k22, k23, k24, k25 = k[2, 0], k[2, 1], k[2, 2], k[2, 3], k[2, 4], k[2, 5]
-    k31, k32, k33, k34, k35 = k[3, 1], k[3, 2], k[3, 3], k[3, 4], k[3, 5]
-    k40, k41, k42, k43, k44, k45 = k[4, 0], k[4, 1], k[4, 2], k[4, 3], k[4, 4], k[4, 5]
-    s = src[p + x0 - 5:p + x1 + 5]
-    if na == 1:
-        for x in range(x1 - x0):
-            c = s[x + 5]
-            e1 = s[x + 5 + 1] + s[x + 5 - 1]
-            e2 = s[x + 5 + 2] + s[x + 5 - 2]
-            e3 = s[x + 5 + 3] + s[x + 5 - 3]
-            e4 = s[x + 5 + 4] + s[x + 5 - 4]
-            e5 = s[x + 5 + 5] + s[x + 5 - 5]
-            d0[x0 + x] = k00 * c + k01 * e1 + k02 * e2 + k03 * e3 + k04 * e4 + k05 * e5
-    elif na == 2:
-        for x in range(x1 - x0):
-            c = s[x + 5]
-            e1 = s[x + 5 + 1] + s[x + 5 - 1]
-            o1 = s[x + 5 + 1] - s[x + 5 - 1]
-            e2 = s[x + 5 + 2] + s[x + 5 - 2]
-            o2 = s[x + 5 + 2] - s[x + 5 - 2]
-            e3 = s[x + 5 + 3] + s[x + 5 - 3]
-            o3 = s[x + 5 + 3] - s[x + 5 - 3]
-            e4 = s[x + 5 + 4] + s[x + 5 - 4]
-            o4 = s[x + 5 + 4] - s[x + 5 - 4]
-            e5 = s[x + 5 + 5] + s[x + 5 - 5]
-            o5 = s[x + 5 + 5] - s[x + 5 - 5]
-            d0[x0 + x] = k00 * c + k01 * e1 + k02 * e2 + k03 * e3 + k04 * e4 + k05 * e5
-            d1[x0 + x] = k11 * o1 + k12 * o2 + k13 * o3 + k14 * o4 + k15 * o5
-    elif na == 3:
-        for x in range(x1 - x0):
-            c = s[x + 5]
-            e1 = s[x + 5 + 1] + s[x + 5 - 1]
-            o1 = s[x + 5 + 1] - s[x + 5 - 1]
-            e2 = s[x + 5 + 2] + s[x + 5 - 2]
-            o2 = s[x + 5 + 2] - s[x + 5 - 2]
-            e3 = s[x + 5 + 3] + s[x + 5 - 3]
-            o3 = s[x + 5 + 3] - s[x + 5 - 3]
-            e4 = s[x + 5 + 4] + s[x + 5 - 4]
-            o4 = s[x + 5 + 4] - s[x + 5 - 4]
-            e5 = s[x + 5 + 5] + s[x + 5 - 5]
-            o5 = s[x + 5 + 5] - s[x + 5 - 5]
-            d0[x0 + x] = k00 * c + k01 * e1 + k02 * e2 + k03 * e3 + k04 * e4 + k05 * e5
-            d1[x0 + x] = k11 * o1 + k12 * o2 + k13 * o3 + k14 * o4 + k15 * o5
-            d2[x0 + x] = k20 * c + k21 * e1 + k22 * e2 + k23 * e3 + k24 * e4 + k25 * e5
-    elif na == 4:
-        for x in range(x1 - x0):
-            c = s[x + 5]
-            e1 = s[x + 5 + 1] + s[x + 5 - 1]
-            o1 = s[x + 5 + 1] - s[x + 5 - 1]
-            e2 = s[x + 5 + 2] + s[x + 5 - 2]
-            o2 = s[x + 5 + 2] - s[x + 5 - 2]
-            e3 = s[x + 5 + 3] + s[x + 5 - 3]
-            o3 = s[x + 5 + 3] - s[x + 5 - 3]
-            e4 = s[x + 5 + 4] + s[x + 5 - 4]
-            o4 = s[x + 5 + 4] - s[x + 5 - 4]
-            e5 = s[x + 5 + 5] + s[x + 5 - 5]
-            o5 = s[x + 5 + 5] - s[x + 5 - 5]
-            d0[x0 + x] = k00 * c + k01 * e1 + k02 * e2 + k03 * e3 + k04 * e4 + k05 * e5
-            d1[x0 + x] = k11 * o1 + k12 * o2 + k13 * o3 + k14 * o4 + k15 * o5
-            d2[x0 + x] = k20 * c + k21 * e1 + k22 * e2 + k23 * e3 + k24 * e4 + k25 * e5
-            d3[x0 + x] = k31 * o1 + k32 * o2 + k33 * o3 + k34 * o4 + k35 * o5
-    else:
-        for x in range(x1 - x0):
-            c = s[x + 5]
-            e1 = s[x + 5 + 1] + s[x + 5 - 1]
-            o1 = s[x + 5 + 1] - s[x + 5 - 1]
-            e2 = s[x + 5 + 2] + s[x + 5 - 2]
-            o2 = s[x + 5 + 2] - s[x + 5 - 2]
-            e3 = s[x + 5 + 3] + s[x + 5 - 3]
-            o3 = s[x + 5 + 3] - s[x + 5 - 3]
-            e4 = s[x + 5 + 4] + s[x + 5 - 4]
-            o4 = s[x + 5 + 4] - s[x + 5 - 4]
-            e5 = s[x + 5 + 5] + s[x + 5 - 5]
-            o5 = s[x + 5 + 5] - s[x + 5 - 5]
-            d0[x0 + x] = k00 * c + k01 * e1 + k02 * e2 + k03 * e3 + k04 * e4 + k05 * e5
-            d1[x0 + x] = k11 * o1 + k12 * o2 + k13 * o3 + k14 * o4 + k15 * o5
-            d2[x0 + x] = k20 * c + k21 * e1 + k22 * e2 + k23 * e3 + k24 * e4 + k25 * e5
-            d3[x0 + x] = k31 * o1 + k32 * o2 + k33 * o3 + k34 * o4 + k35 * o5
-            d4[x0 + x] = k40 * c + k41 * e1 + k42 * e2 + k43 * e3 + k44 * e4 + k45 * e5
-
-
-@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _fit_kernel(qp, qvp, r0, valid, ry, rx, sx, sy, need, exps, idx, piv, c0, out):
     # the weighted local-polynomial fit of every valid pixel, row by row: the window moments
     # sum_w q u^a v^b (need) and sum_w q (d - c0) u^a v^b (exps) as separable correlations (along
@@ -1004,14 +846,6 @@ def _fit_kernel(qp, qvp, r0, valid, ry, rx, sx, sy, need, exps, idx, piv, c0, ou
             kx[aa, t] = ((t - rx) * sx) ** aa
     # radii up to (6, 5), the usual ones: every correlation is one pass over the row with a fixed
     # tap count (zero taps past the radius), far fewer loads and stores than a pass per tap
-    fused = ry <= 6 and rx <= 5
-    kyf = np.zeros((5, 7), np.float32)
-    kxf = np.zeros((5, 6), np.float32)
-    for bb in range(5):
-        for u in range(ry + 1):
-            kyf[bb, u] = (u * sy) ** bb
-        for u in range(rx + 1):
-            kxf[bb, u] = (u * sx) ** bb
     pc = max(rx, 5)
     pw = w + 2 * pc
     # float32 sums (twice the lanes of float64): the data are centred and the coordinates scaled
@@ -1066,86 +900,73 @@ def _fit_kernel(qp, qvp, r0, valid, ry, rx, sx, sy, need, exps, idx, piv, c0, ou
         # columns feeding the span [x0, x1): [c0x, c1x) of the image, padded index + pc
         c0x, c1x = max(0, x0 - rx), min(w, x1 + rx)
         n = c1x - c0x
-        if fused:
-            # written over [c0x, c1x); what the row pass reads beyond it is the zero padding
-            # outside the image or older finite sums under zero taps
-            _col_taps6(qp, r0, y, c0x, c1x, kyf, colq, pc, 3 if ncb <= 3 else 5)
-            _col_taps6(qvp, r0, y, c0x, c1x, kyf, colv, pc, 3)
-            for sidx in range(8):
-                if na[sidx] == 0:
-                    continue
-                src = colq[sidx] if sidx < 5 else colv[sidx - 5]
-                dr = dest[sidx]
-                _row_taps5(src, x0, x1, pc, kxf, na[sidx], buf[dr[0]], buf[dr[1]], buf[dr[2]], buf[dr[3]],
-                           buf[dr[4]])
-        else:
+        for bb in range(ncb):
+            for x in range(x0 - rx + pc, x1 + rx + pc):
+                colq[bb, x] = 0.0
+        for bb in range(nvb):
+            for x in range(x0 - rx + pc, x1 + rx + pc):
+                colv[bb, x] = 0.0
+        # the taps pair up symmetrically (v^b is even or odd in dy): rows y + u and y - u once per u
+        qr = qp[r0 + y, c0x:c1x]
+        vr = qvp[r0 + y, c0x:c1x]
+        cr = colq[0, c0x + pc:c1x + pc]
+        for x in range(n):
+            cr[x] += qr[x]
+        cr = colv[0, c0x + pc:c1x + pc]
+        for x in range(n):
+            cr[x] += vr[x]
+        for u in range(1, ry + 1):
+            # slices indexed from 0 (no offsets): the loops vectorise; rows off the image are zero
+            qpl = qp[r0 + y + u, c0x:c1x]
+            qm = qp[r0 + y - u, c0x:c1x]
+            vp = qvp[r0 + y + u, c0x:c1x]
+            vm = qvp[r0 + y - u, c0x:c1x]
             for bb in range(ncb):
-                for x in range(x0 - rx + pc, x1 + rx + pc):
-                    colq[bb, x] = 0.0
+                kk = ky[bb, ry + u]
+                cr = colq[bb, c0x + pc:c1x + pc]
+                if bb % 2 == 0:
+                    for x in range(n):
+                        cr[x] += kk * (qpl[x] + qm[x])
+                else:
+                    for x in range(n):
+                        cr[x] += kk * (qpl[x] - qm[x])
             for bb in range(nvb):
-                for x in range(x0 - rx + pc, x1 + rx + pc):
-                    colv[bb, x] = 0.0
-            # the taps pair up symmetrically (v^b is even or odd in dy): rows y + u and y - u once per u
-            qr = qp[r0 + y, c0x:c1x]
-            vr = qvp[r0 + y, c0x:c1x]
-            cr = colq[0, c0x + pc:c1x + pc]
-            for x in range(n):
-                cr[x] += qr[x]
-            cr = colv[0, c0x + pc:c1x + pc]
-            for x in range(n):
-                cr[x] += vr[x]
-            for u in range(1, ry + 1):
-                # slices indexed from 0 (no offsets): the loops vectorise; rows off the image are zero
-                qpl = qp[r0 + y + u, c0x:c1x]
-                qm = qp[r0 + y - u, c0x:c1x]
-                vp = qvp[r0 + y + u, c0x:c1x]
-                vm = qvp[r0 + y - u, c0x:c1x]
-                for bb in range(ncb):
-                    kk = ky[bb, ry + u]
-                    cr = colq[bb, c0x + pc:c1x + pc]
-                    if bb % 2 == 0:
-                        for x in range(n):
-                            cr[x] += kk * (qpl[x] + qm[x])
-                    else:
-                        for x in range(n):
-                            cr[x] += kk * (qpl[x] - qm[x])
-                for bb in range(nvb):
-                    kk = ky[bb, ry + u]
-                    cr = colv[bb, c0x + pc:c1x + pc]
-                    if bb % 2 == 0:
-                        for x in range(n):
-                            cr[x] += kk * (vp[x] + vm[x])
-                    else:
-                        for x in range(n):
-                            cr[x] += kk * (vp[x] - vm[x])
-            for i in range(nm + nb):
-                if i < nm:
-                    dst = buf[home[i]]
-                    src = colq[need[i, 1]]
-                    aa = need[i, 0]
+                kk = ky[bb, ry + u]
+                cr = colv[bb, c0x + pc:c1x + pc]
+                if bb % 2 == 0:
+                    for x in range(n):
+                        cr[x] += kk * (vp[x] + vm[x])
                 else:
-                    dst = buf[rrow[i - nm]]
-                    src = colv[exps[i - nm, 1]]
-                    aa = exps[i - nm, 0]
-                dst = dst[x0:x1]
-                m = x1 - x0
-                sc = src[x0 + pc:x1 + pc]
-                if aa == 0:
+                    for x in range(n):
+                        cr[x] += kk * (vp[x] - vm[x])
+        for i in range(nm + nb):
+            if i < nm:
+                dst = buf[home[i]]
+                src = colq[need[i, 1]]
+                aa = need[i, 0]
+            else:
+                dst = buf[rrow[i - nm]]
+                src = colv[exps[i - nm, 1]]
+                aa = exps[i - nm, 0]
+            dst = dst[x0:x1]
+            m = x1 - x0
+            sc = src[x0 + pc:x1 + pc]
+            if aa == 0:
+                for x in range(m):
+                    dst[x] = sc[x]
+            else:
+                for x in range(m):
+                    dst[x] = 0.0
+            for u in range(1, rx + 1):
+                kk = kx[aa, rx + u]
+                sp = src[x0 + pc + u:x1 + pc + u]
+                sm = src[x0 + pc - u:x1 + pc - u]
+                if aa % 2 == 0:
                     for x in range(m):
-                        dst[x] = sc[x]
+                        dst[x] += kk * (sp[x] + sm[x])
                 else:
                     for x in range(m):
-                        dst[x] = 0.0
-                for u in range(1, rx + 1):
-                    kk = kx[aa, rx + u]
-                    sp = src[x0 + pc + u:x1 + pc + u]
-                    sm = src[x0 + pc - u:x1 + pc - u]
-                    if aa % 2 == 0:
-                        for x in range(m):
-                            dst[x] += kk * (sp[x] + sm[x])
-                    else:
-                        for x in range(m):
-                            dst[x] += kk * (sp[x] - sm[x])
+                        dst[x] += kk * (sp[x] - sm[x])
         if nb == 6:
             _row6(buf, rows6, x0, x1, piv32, b6)
         for x in range(x0, x1):
