@@ -72,8 +72,9 @@ def _median_jump_kernel(d, mh, ml, d0, step, count, median_px, edge_px, core):
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _areas(lab, n):
-    # counted in runs: one increment per run of a label, not a dependent one per pixel
+def label_areas(lab, n):
+    # pixels of each of the n labels of lab, counted in runs: one increment per run of a label, not a
+    # dependent one per pixel
     area = np.zeros(n, np.int64)
     if lab.shape[1] == 0:
         return area
@@ -147,7 +148,7 @@ def remove_outliers(disparity: np.ndarray, median_px: float = 1.0, edge_px: floa
     n, lab = cv2.connectedComponents(core, connectivity=4, ltype=cv2.CV_32S)
     if n > 1:
         min_area = max(min_component_px, min_component_frac * n_valid)
-        keep = _areas(lab, n) >= min_area
+        keep = label_areas(lab, n) >= min_area
         keep[0] = False
         _keep_kernel(d, lab, keep, -1.0 if attach_px is None else float(attach_px))
     return d

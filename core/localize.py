@@ -8,6 +8,8 @@ import cv2
 import numba
 import numpy as np
 
+from .fusion import label_areas
+
 
 @dataclass(frozen=True, eq=False)
 class Region:
@@ -55,20 +57,7 @@ def modulation_mask(modulation: np.ndarray, min_modulation: float = 4.0, rel_thr
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _big_parts_upsampled(lab, n, min_area, full, thr, yi, xi, out):
     # out = (part of lab at least min_area large, picked at (yi, xi)) & (full > thr)
-    area = np.zeros(n, np.int64)
-    for y in range(lab.shape[0]):
-        # counted in runs: one counter increment per run, not a dependent one per pixel
-        cur = lab[y, 0]
-        run = 0
-        for x in range(lab.shape[1]):
-            v = lab[y, x]
-            if v == cur:
-                run += 1
-            else:
-                area[cur] += run
-                cur = v
-                run = 1
-        area[cur] += run
+    area = label_areas(lab, n)
     keep = np.empty(n, np.bool_)
     for i in range(n):
         keep[i] = i > 0 and area[i] >= min_area
