@@ -32,6 +32,7 @@ from .core.projector import (
     match_with_projector,
     projector_disparity,
     refit_projector_model,
+    slip_separation,
     right_only_pixels,
     unoccluded,
 )
@@ -64,6 +65,10 @@ class ReconstructionOptions:
         view on the calling thread, the other on a small shared pool thread).
     single_view : also triangulate, against the projector's fringe planes, the pixels that only one
         camera decodes (the other camera occluded, or too dark there).
+    min_slip_separation : an earlier frame's projector pencil is used to match (left, right and
+        projector agreeing) only where a stereo pair slipped by one fringe period lands at least this
+        far (half-periods, median) off its planes; a projector near the line through the two cameras
+        cannot tell such a slip, and the search runs instead.
     """
 
     depth_range_mm: tuple[float, float] = (150.0, 4000.0)
@@ -75,6 +80,7 @@ class ReconstructionOptions:
     dense: bool = True
     threads: int = 2
     single_view: bool = True
+    min_slip_separation: float = 0.2
     match: MatchOptions = field(default_factory=MatchOptions)
     dense_options: DenseOptions = field(default_factory=DenseOptions)
 
@@ -300,6 +306,8 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     views_geo = {c: ViewGeometry(0.0 if c == "left" else B, B, f, rect.cx_left if c == "left" else rect.cx_right,
                                  rect.cy, off) for c in ("left", "right")}
     match = None
+    if projector is not None and not projector.separation >= o.min_slip_separation:
+        projector = None  # it cannot check pairs on this rig (or was fitted on a flat scene): search
     if projector is not None:
         # the pencil of an earlier frame (the projector is fixed to the rig): pairs checked against it
         mid = h // 2
@@ -313,9 +321,20 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
                             lambda: match_with_projector(projector, cross["left"], cross["right"], views_geo["left"],
                                                          d_range, rows=(mid, h)))
         match = np.maximum(top, bottom)  # each is -1 outside its rows
-        if (match >= 0).mean() < 0.5:  # the rig changed, or the pencil was not this projector's
-            warnings.append(f"frame {frame.index}: the earlier frame's projector pencil matched only "
-                            f"{100 * (match >= 0).mean():.0f}% of the change-overs; searching instead")
+        # the pairs must sit on the pencil's planes about as tightly as the points it was fitted on
+        # (a pencil fitted on a flat scene is loose off it, and can hold a shifted labelling loosely)
+        m = match >= 0
+        fit = np.nan
+        if m.mean() >= 0.5:
+            q = projector.order(rect.to_rect(rect.triangulate(cross["left"].x[m], cross["right"].x[match[m]],
+                                                              cross["left"].rows[m])))
+            fit = float(np.sqrt(np.nanmean((q - np.rint(q)) ** 2)))
+        if not m.mean() >= 0.5 or not fit <= max(0.03, 3 * projector.order_rms):
+            # the rig changed, or the pencil was not this projector's
+            warnings.append(f"frame {frame.index}: the earlier frame's projector pencil matched "
+                            f"{100 * m.mean():.0f}% of the change-overs" + (f" {fit:.3f} half-periods off its planes"
+                                                                           if np.isfinite(fit) else "")
+                            + "; searching instead")
             match, projector = None, None
         else:
             row_match = match
@@ -368,6 +387,10 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     if projector is None and axis is not None and o.dense:
         projector = fit_projector_model(rect.R1 @ axis.direction, rect.R1 @ axis.point,
                                         np.where((row_match >= 0)[:, None], sparse_rect, np.nan), cross["left"])
+    if projector is not None:
+        # whether the next frames may match against it
+        projector = dataclasses.replace(projector, separation=slip_separation(projector, cross["left"], cross["right"],
+                                                                              match, views_geo["left"]))
     if projector is not None and o.single_view and o.dense:
         pts_r = np.full((len(cross["right"]), 3), np.nan)
         pts_r[match[ok]] = sparse_rect[ok]

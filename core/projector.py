@@ -33,6 +33,10 @@ class ProjectorModel:
     coeffs : (4,) the fringe order of an angle, ``q = (c0 cos + c1 sin) / (c2 cos + c3 sin)``.
     order_rms : RMS of the matched change-overs' orders about their integers (half-periods).
     n_fringes : distinct fringe planes the fit rests on; q_range : (lowest, highest) of their orders.
+    separation : how far off its planes (half-periods, median) a stereo pair slipped by one fringe
+        period lands (:func:`slip_separation`); NaN until measured.  A projector near the line through
+        the two cameras, or a pencil fitted on a flat scene, cannot tell such a slip (small values):
+        then it must not be used to match.
     """
 
     direction: np.ndarray
@@ -43,6 +47,7 @@ class ProjectorModel:
     order_rms: float
     n_fringes: int
     q_range: tuple[int, int]
+    separation: float = float("nan")
 
     def angles(self, points: np.ndarray) -> np.ndarray:
         """(N,) angle about the axis of (N, 3) points, rad (NaN rows give NaN)."""
@@ -632,6 +637,37 @@ def right_only_pixels(valid_right: np.ndarray, disp_right: np.ndarray, valid_lef
                               np.ascontiguousarray(valid_left, np.bool_), np.empty(vr.size, np.int64))
 
 
+def slip_separation(model: ProjectorModel, left: Crossings, right: Crossings, match: np.ndarray,
+                    left_view: ViewGeometry, samples: int = 4000) -> float:
+    """Median distance, in half-periods, from the nearest fringe plane of the points that matched
+    pairs would give if their right partner slipped one fringe period (two crossings) either way.
+    Right pairs lie within a few hundredths of a plane; a pencil that lets slipped pairs land as
+    close cannot check the matching."""
+    ok = np.flatnonzero(np.asarray(match) >= 0)
+    if ok.size == 0:
+        return float("nan")
+    if ok.size > samples:
+        ok = ok[np.linspace(0, ok.size - 1, samples).astype(np.int64)]
+    rows_l = left.rows
+    rows_r = right.rows
+    g = left_view
+    res = []
+    for shift in (-2, 2):
+        j = match[ok] + shift
+        keep = (j >= 0) & (j < len(right))
+        a, j = ok[keep], j[keep]
+        keep = rows_r[j] == rows_l[a]
+        a, j = a[keep], j[keep]
+        d = left.x[a] - right.x[j] - g.cx_offset
+        with np.errstate(divide="ignore", invalid="ignore"):
+            z = g.focal_px * g.baseline_mm / d
+            pts = np.stack([(left.x[a] - g.cx) / g.focal_px * z, (rows_l[a] - g.cy) / g.focal_px * z, z], axis=1)
+            q = model.order(pts)
+        res.append(np.abs(q - np.rint(q))[(z > 0) & np.isfinite(q)])
+    r = np.concatenate(res)
+    return float(np.median(r)) if r.size else float("nan")
+
+
 @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def _linked(xl, pl, start, stop, a, max_dx):
     # the crossing of a's polarity nearest it among xl[start:stop] (sorted, from the first one
@@ -689,11 +725,20 @@ def _trinocular_kernel(xl, pl, rsl, xr, pr, rsr, d_lo, d_hi, P, e1, e2, c, f, B,
                     continue
                 i = a - base
                 k = cn[i]
-                if k < K:
-                    cj[i, k] = b
-                    cq[i, k] = int(qi)
-                    cr[i, k] = r
+                if k == K:
+                    # full: the candidate furthest off its plane makes room (a pencil fitted on a flat
+                    # scene holds many wrong pairs loosely, the right one tightly)
+                    k = 0
+                    for t in range(1, K):
+                        if cr[i, t] > cr[i, k]:
+                            k = t
+                    if cr[i, k] <= r:
+                        continue
+                else:
                     cn[i] = k + 1
+                cj[i, k] = b
+                cq[i, k] = int(qi)
+                cr[i, k] = r
     # along the row: neighbour i + m should have a candidate of order q + m (one fringe per crossing
     # along a surface).  A labelling shifted by whole periods can agree too (its points may land near
     # other fringe planes): its larger residuals tell it, so the cost is the run's mean residual plus

@@ -324,3 +324,20 @@ def test_tracked_pencil_on_a_ball_before_a_wall(seed):
         # one camera and the projector (a shorter baseline than the pair's), on the far wall, in short
         # runs beside the ball: at 480x360 and 1 m a disparity error of 0.1 px is already 1 mm
         assert added.sum() > 800 and np.median(e) < min(0.35, 3 * np.median(e0)) and np.mean(e > 1.0) < 0.25, cam
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_projector_on_the_camera_baseline_does_not_check_pairs(seed):
+    # with the projector on the line through the cameras, a pair slipped by one fringe period lands
+    # near a fringe plane too: the pencil then must not match; a projector above the line can
+    ball = Sphere(np.array([30.0 - 10 * seed, 0.0, 700.0]), 75.0)
+    on = make_rig(size=(480, 360), period_cam_px=11.0 + 2 * seed, proj_centre=(90.0, 0.0, 5.0))
+    above = make_rig(size=(480, 360), period_cam_px=11.0 + 2 * seed)
+    frame = render(on, ball, seed=seed, albedo=_albedo)
+    res = reconstruct_frame(on.rig, frame, ReconstructionOptions(use_face=False))
+    assert res.projector is not None and res.projector.separation < 0.1
+    again = reconstruct_frame(on.rig, frame, ReconstructionOptions(use_face=False), projector=res.projector)
+    np.testing.assert_array_equal(again.cloud.points, res.cloud.points)  # searched, as without a pencil
+    sep = reconstruct_frame(above.rig, render(above, ball, seed=seed, albedo=_albedo),
+                            ReconstructionOptions(use_face=False)).projector.separation
+    assert sep > ReconstructionOptions().min_slip_separation

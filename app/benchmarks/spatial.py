@@ -172,7 +172,11 @@ def run(args: argparse.Namespace) -> None:
                       + (f"  radius err {sg_extras.get('radius_error_mm', float('nan')):+.4f}" if sg_extras else ""))
                 if res.warnings:
                     print("  warnings: " + "; ".join(res.warnings))
-                if pencil is not None:
+                if pencil is not None and not pencil.separation >= ReconstructionOptions().min_slip_separation:
+                    print(f"  tracked: not used: a pair slipped by one fringe period lands {pencil.separation:.3f} "
+                          "half-periods off the pencil's planes (the projector is near the line through the "
+                          "cameras), too close to check pairs; later frames search too")
+                elif pencil is not None:
                     # a later frame of a scan: the change-overs matched against the pencil already known
                     cpu0 = time.process_time()
                     tr = reconstruct_frame(reader.rig, frame, session_meta=reader.meta, projector=pencil)
