@@ -30,7 +30,8 @@ from .core.cpd import CPDOptions, CPDResult, DisplacementField, ransac_rigid, re
 from .core.records import DenseMaps, PointCloud
 from .core.rig import Rig
 from .core.superres import SuperResOptions, super_resolve
-from .core.temporal import fit_ray_homography, nanmedian_filter, normal_map, project_rays, texture_flow
+from .core.temporal import (fit_ray_homography, nanmedian_filter, nearest_corner_gap, normal_map, project_rays,
+                            sample_maps, texture_flow)
 
 CAMERAS = ("left", "right")
 
@@ -44,7 +45,6 @@ class TemporalOptions:
     gate_sigmas, min_gate_mm : a sample agrees with the reference when its range differs by less than
         ``max(min_gate_mm, gate_sigmas * noise)``, noise being the frame's robust (MAD) range noise, mm.
     median_radius : radius of the reference median filter, camera pixels.
-    texture_eps : noise scale of the texture channels, grey levels.
     age_decay : weight of a sample per frame of age (1: all frames of the window count alike).
     bias_px : width (camera pixels) of the smooth range correction of registered frames against the
         newest one (0: none); residuals beyond ``bias_clip_mm`` do not enter it.
@@ -55,8 +55,10 @@ class TemporalOptions:
         and only as far as the range correction (``bias_px``) reaches from the newest frame's data.
     fill_margin_px : a hole-filling sample within this many camera pixels of the newest frame's data must
         lie within that data's local range envelope (else it is across a depth discontinuity).
-    min_noise_mm : floor on the noise scale handed to the super-resolution (below it the L1 prior would
-        flatten real detail).
+    min_noise_mm : floor on the noise scale handed to the super-resolution, mm: below it both penalties are
+        quadratic, so that inliers average like a mean (the robust L1 part is for residuals above it);
+        0.2 instead of 0.05 lowered the fused RMS by 1-5 % on the static and moving heads and on the
+        synthetic face.
     flow_refine : refine the CPD motion by texture flow between the previous and the newest frame (CPD
         matches shapes: on smooth cheeks points slide along the surface; the texture pins them).
     flow_stride : every how many camera pixels a flow correspondence enters the refit of the field.
@@ -69,6 +71,11 @@ class TemporalOptions:
     feature_min_inliers : fewer RANSAC inliers than this: CPD starts from no motion.
     flow_max_change_mm : a refined field that moves the registration points by more than this (median)
         from where CPD put them is refused (the flow only corrects sliding of about a pixel).
+    warp_stride : the motion's kernel part is evaluated exactly on every n-th pixel of a stored frame's map
+        and interpolated in between where the surface is smooth (``DisplacementField.on_grid``).
+    started_iterations : caps on CPD's rigid and non-rigid EM iterations when the feature matches give it its
+        start (the texture flow then refines it): the same registration on the moving heads as the full
+        caps of ``cpd`` (used without a start) at about 60 % of the time.
     cpd, superres : options of the two stages.
     """
 
@@ -77,13 +84,12 @@ class TemporalOptions:
     gate_sigmas: float = 4.0
     min_gate_mm: float = 1.0
     median_radius: int = 2
-    texture_eps: float = 3.0
     age_decay: float = 1.0
     temporal_gate_mm: float = 0.3
     fill_max_spread_mm: float = 0.15
     bias_px: float = 8.0
     fill_margin_px: int = 3
-    min_noise_mm: float = 0.05
+    min_noise_mm: float = 0.2
     bias_clip_mm: float = 2.0
     flow_refine: bool = True
     flow_stride: int = 3
@@ -91,9 +97,12 @@ class TemporalOptions:
     flow_prior: float = 1e-4
     min_flow_points: int = 300
     flow_max_change_mm: float = 1.5
+    warp_stride: int = 4
     feature_init: bool = True
     feature_min_inliers: int = 25
-    cpd: CPDOptions = field(default_factory=CPDOptions)
+    started_iterations: tuple[int, int] = (15, 20)
+    # 1000 points query the k-d tree faster on one thread than the threads take to start
+    cpd: CPDOptions = field(default_factory=lambda: CPDOptions(workers=1))
     superres: SuperResOptions = field(default_factory=SuperResOptions)
 
     def __post_init__(self) -> None:
@@ -103,6 +112,10 @@ class TemporalOptions:
             raise ValueError(f"TemporalOptions.min_agreement must be in [0, 1], got {self.min_agreement}")
         if not self.gate_sigmas > 0 or not self.min_gate_mm > 0:
             raise ValueError("TemporalOptions.gate_sigmas and min_gate_mm must be > 0")
+        if int(self.warp_stride) != self.warp_stride or self.warp_stride < 1:
+            raise ValueError(f"TemporalOptions.warp_stride must be an integer >= 1, got {self.warp_stride}")
+        if len(self.started_iterations) != 2 or min(self.started_iterations) < 0:
+            raise ValueError(f"TemporalOptions.started_iterations must be two counts >= 0, got {self.started_iterations}")
         if not 0 < self.age_decay <= 1:
             raise ValueError(f"TemporalOptions.age_decay must be in (0, 1], got {self.age_decay}")
 
@@ -144,11 +157,16 @@ class _Stored:
     """One frame of the window: self-consistent samples per camera, moved into the newest frame."""
 
     index: int
-    points: dict[str, np.ndarray]     # (N, 3) float32 mm
-    colors: dict[str, np.ndarray]     # (N, 3) float32
+    # per camera, the frame's crop of the camera map moved into the newest frame: (h, w, 3) float32 mm, NaN
+    # off the self-consistent pixels (organised, so that the motion is evaluated on a coarse lattice)
+    points: dict[str, np.ndarray]
+    keep: dict[str, np.ndarray]       # (h, w) bool, the self-consistent pixels
+    colors: dict[str, np.ndarray]     # (N, 3) float32, texture of the keep pixels (row-major order)
     reg_points: np.ndarray            # (S, 3) float64 mm, in this frame's own coordinates
     # per camera, its own crop for the texture flow: ((u0, v0), xyz (h, w, 3), grey (h, w), keep (h, w))
     crops: dict[str, tuple] = field(default_factory=dict)
+    # per camera, ORB features of the crop: (positions (n, 2) crop pixels, descriptors) or None
+    features: dict[str, tuple | None] = field(default_factory=dict)
 
 
 class TemporalFuser:
@@ -276,8 +294,9 @@ class TemporalFuser:
             H = self._grid_projection(cam, m, report)
             lo, hi = _range_envelope(ref, opt.fill_margin_px)
             cams[cam] = dict(box=(u0, v0, u1 - u0, v1 - v0), ref=ref, gate=gate, keep=keep, H=H,
-                             ref_lo=lo, ref_hi=hi, ref_span=hi - lo,
+                             ref_lo_hi=np.stack([ref, lo, hi]), ref_span=hi - lo,
                              xyz=xyz, tex=m.texture[v0:v1, u0:u1], valid=valid)
+            cams[cam]["grey"] = _grey(cams[cam]["tex"])
             report.noise_mm[cam] = noise
             report.kept[cam] = float(keep.sum() / max(valid.sum(), 1))
         lap("reference")
@@ -298,12 +317,17 @@ class TemporalFuser:
         lap("subsample")
 
         # --- register the previous frame onto this one; move the whole window -------------------------
+        features: dict[str, tuple | None] = {}     # the newest frame's ORB features, kept for the next one
         if self._frames:
             prev = self._frames[-1]
             try:
-                initial = self._feature_motion(prev, cams, report) if opt.feature_init else None
+                initial = self._feature_motion(prev, cams, features, report) if opt.feature_init else None
                 lap("features")
-                reg = register(prev.reg_points, reg_points, opt.cpd, target_normals=reg_normals, initial=initial)
+                cpd = opt.cpd
+                if initial is not None:
+                    cpd = dataclasses.replace(cpd, rigid_iterations=min(cpd.rigid_iterations, opt.started_iterations[0]),
+                                              nonrigid_iterations=min(cpd.nonrigid_iterations, opt.started_iterations[1]))
+                reg = register(prev.reg_points, reg_points, cpd, target_normals=reg_normals, initial=initial)
                 agreement = self._agreement(reg.moved, cams)
                 lap("registration")
                 if opt.flow_refine and agreement >= opt.min_agreement:
@@ -323,12 +347,11 @@ class TemporalFuser:
             else:
                 for f in self._frames:
                     for cam in f.points:
-                        f.points[cam] = reg.field(f.points[cam])
+                        f.points[cam] = reg.field.on_grid(f.points[cam], f.keep[cam], opt.warp_stride)
                 lap("warp")
 
         # --- per camera: weighted samples, super-resolution ------------------------------------------
         out_pts, out_col, out_src = [], [], []
-        eps_tex = opt.texture_eps
         used = 1
         for cam, c in cams.items():
             u0, v0, bw, bh = c["box"]
@@ -337,13 +360,13 @@ class TemporalFuser:
             vals = [np.concatenate([c["xyz"][vs, us], c["tex"][vs, us].astype(np.float32)], 1)]
             wts = [np.ones(len(us), np.float32)]
             for age, f in enumerate(reversed(self._frames), start=1):
-                if cam not in f.points or len(f.points[cam]) == 0:
+                if cam not in f.points or not f.keep[cam].any():
                     continue
-                p = f.points[cam]
+                p = f.points[cam][f.keep[cam]]
                 puv = project_rays(c["H"], p, self.centres[cam])
                 ray = p - self.centres[cam].astype(np.float32)
                 prng = np.linalg.norm(ray, axis=1)
-                refv, slope = _sample_reference(c["ref"], puv[:, 0] - u0, puv[:, 1] - v0)
+                (refv, lo_v, hi_v), slope = sample_maps(c["ref_lo_hi"], puv[:, 0] - u0, puv[:, 1] - v0)
                 corrected = np.ones(len(p), bool)
                 local_spread = np.zeros(len(p), np.float32)
                 if opt.bias_px > 0:
@@ -367,8 +390,6 @@ class TemporalFuser:
                              (spread <= fill_ok) & corrected & (local_spread <= 2.0 * fill_ok))
                 # a sample that fills a hole must not sit beside the newest frame's data at another depth:
                 # that is a depth discontinuity (nose side, face border), where filling makes flying points
-                lo_v, _ = _sample_reference(c["ref_lo"], puv[:, 0] - u0, puv[:, 1] - v0)
-                hi_v, _ = _sample_reference(c["ref_hi"], puv[:, 0] - u0, puv[:, 1] - v0)
                 beside = ~np.isfinite(refv) & np.isfinite(lo_v)
                 w &= ~(beside & ((prng < lo_v - c["gate"]) | (prng > hi_v + c["gate"])))
                 w &= np.all(np.isfinite(puv), axis=1)
@@ -381,8 +402,9 @@ class TemporalFuser:
             # the HR grid covers what earlier frames saw beyond the newest frame's extent (face border)
             hgt, wid = maps[cam].valid.shape
             fin = np.all(np.isfinite(uv), axis=1) & (wts > 0)
-            lo = np.maximum(np.floor(uv[fin].min(0)) - 2, 0).astype(int)
-            hi = np.minimum(np.ceil(uv[fin].max(0)) + 3, [wid, hgt]).astype(int)
+            uv_in = uv[fin]
+            lo = np.maximum(np.floor(uv_in.min(0)) - 2, 0).astype(int)
+            hi = np.minimum(np.ceil(uv_in.max(0)) + 3, [wid, hgt]).astype(int)
             box = (int(lo[0]), int(lo[1]), int(hi[0] - lo[0]), int(hi[1] - lo[1]))
             # X, Y, Z of a camera's map are one range per pixel ray (every dense point, and every
             # registered sample at its projected position, lies on its ray): super-resolve the range and
@@ -390,40 +412,46 @@ class TemporalFuser:
             centre32 = self.centres[cam].astype(np.float32)
             rng_s = np.linalg.norm(vals[:, :3] - centre32, axis=1, keepdims=True)
             eps = np.array([max(report.noise_mm[cam], opt.min_noise_mm)], np.float32)
-            sr = super_resolve(uv, rng_s, wts, box, eps, opt.superres)
-            # texture: the robust shift-and-add start is enough (it is looked at, not measured)
-            tex = super_resolve(uv, vals[:, 3:], wts, box, np.full(3, eps_tex, np.float32),
-                                dataclasses.replace(opt.superres, iterations=0, robust_passes=0))
-            valid = sr.valid & np.isfinite(sr.image[0]) & np.all(np.isfinite(tex.image), axis=0)
-            gu, gv = sr.camera_coords()
+            # texture: the shift-and-add is enough (it is looked at, not measured)
+            sr = super_resolve(uv, rng_s, wts, box, eps, opt.superres, shift_add=vals[:, 3:])
+            valid = sr.valid & np.isfinite(sr.image[0]) & np.all(np.isfinite(sr.shift_add), axis=0)
+            iv, ju = np.nonzero(valid)
+            gu = sr.origin[0] + (ju + 0.5) / sr.scale - 0.5
+            gv = sr.origin[1] + (iv + 0.5) / sr.scale - 0.5
+            rng_hr = sr.image[0][iv, ju]
             # an HR range between two depths of the newest frame (a pixel straddling a depth step mixes
             # samples of both sides) is a flying point: keep an HR pixel only near one of its camera
             # pixels' reference ranges (or where the newest frame has none: a filled hole); the
             # tolerance is the gate plus what the local range slope gives over a pixel (steep face sides)
-            nearest = _nearest_corner_gap(c["ref"], gu - u0, gv - v0, sr.image[0])
-            span, _ = _sample_reference(c["ref_span"], (gu - u0).ravel(), (gv - v0).ravel())
-            per_px = np.nan_to_num(span.reshape(gu.shape), nan=0.0) / (2 * opt.fill_margin_px + 1)
-            valid &= ~(nearest > c["gate"] + 1.5 * per_px)
+            nearest = nearest_corner_gap(c["ref"], gu - u0, gv - v0, rng_hr)
+            span, _ = sample_maps(c["ref_span"], gu - u0, gv - v0)
+            per_px = np.nan_to_num(span, nan=0.0) / (2 * opt.fill_margin_px + 1)
+            flying = nearest > c["gate"] + 1.5 * per_px
+            valid[iv[flying], ju[flying]] = False
+            keep_hr = ~flying
+            iv, ju, gu, gv, rng_hr = iv[keep_hr], ju[keep_hr], gu[keep_hr], gv[keep_hr], rng_hr[keep_hr]
             rays = np.stack([gu, gv, np.ones_like(gu)], -1) @ np.linalg.inv(c["H"]).T
-            rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
-            xyz_hr = (self.centres[cam] + rays * sr.image[0][..., None]).astype(np.float32)
-            xyz_hr[~valid] = np.nan
-            tex_hr = np.clip(np.rint(np.moveaxis(tex.image, 0, -1)), 0, 255)
+            rays *= (rng_hr / np.linalg.norm(rays, axis=-1))[:, None]
+            xyz_hr = np.full(valid.shape + (3,), np.nan, np.float32)
+            xyz_hr[iv, ju] = self.centres[cam] + rays
+            tex_hr = np.clip(np.rint(np.moveaxis(sr.shift_add, 0, -1)), 0, 255)
             tex_hr = np.where(valid[..., None], tex_hr, 0).astype(np.uint8)
             report.maps[cam] = DenseMaps(xyz=xyz_hr, texture=tex_hr, valid=valid)
             report.grids[cam] = (sr.origin, sr.scale)
-            out_pts.append(xyz_hr[valid])
-            out_col.append(tex_hr[valid])
-            out_src.append(np.full(int(valid.sum()), CAMERAS.index(cam), np.uint8))
+            out_pts.append(xyz_hr[iv, ju])
+            out_col.append(tex_hr[iv, ju])
+            out_src.append(np.full(len(iv), CAMERAS.index(cam), np.uint8))
             lap(f"superres_{cam}")
 
         # --- store the newest frame (its own self-consistent samples) and trim the window ------------
         self._frames.append(_Stored(
             index=index,
-            points={cam: c["xyz"][c["keep"]].astype(np.float32) for cam, c in cams.items()},
+            points={cam: np.where(c["keep"][..., None], c["xyz"], np.nan).astype(np.float32) for cam, c in cams.items()},
+            keep={cam: c["keep"] for cam, c in cams.items()},
             colors={cam: c["tex"][c["keep"]].astype(np.float32) for cam, c in cams.items()},
             reg_points=reg_points,
-            crops={cam: ((c["box"][0], c["box"][1]), c["xyz"], _grey(c["tex"]), c["keep"]) for cam, c in cams.items()}))
+            crops={cam: ((c["box"][0], c["box"][1]), c["xyz"], c["grey"], c["keep"]) for cam, c in cams.items()},
+            features=features))
         keep_frames = self.window - 1          # the next frame fuses with at most K - 1 earlier ones
         del self._frames[:len(self._frames) - keep_frames]
         report.fused = True
@@ -432,31 +460,38 @@ class TemporalFuser:
         return PointCloud(np.concatenate(out_pts).astype(np.float32), np.concatenate(out_col),
                           np.concatenate(out_src))
 
-    def _feature_motion(self, prev: _Stored, cams: dict, report: FusionReport):
+    def _feature_motion(self, prev: _Stored, cams: dict, features: dict, report: FusionReport):
         """Rigid (R, t) from ORB matches of the previous and newest frames' textures lifted to 3D by their
-        maps (RANSAC), or None when too few matches agree."""
+        maps (RANSAC), or None when too few matches agree.  The newest frame's features go into
+        ``features`` (the next frame matches against them instead of detecting them again)."""
         import cv2
 
         orb = cv2.ORB_create(nfeatures=1500, fastThreshold=10)
         matcher = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True)
+
+        def detect(grey, keep):
+            mask = cv2.erode(keep.astype(np.uint8), np.ones((9, 9), np.uint8))
+            kp, des = orb.detectAndCompute(np.clip(grey, 0, 255).astype(np.uint8), mask)
+            if des is None or len(kp) < 3:
+                return None
+            return np.array([k.pt for k in kp]), des
+
         src, dst = [], []
         for cam, c in cams.items():
+            features[cam] = detect(c["grey"], c["keep"])
             if cam not in prev.crops:
                 continue
             _, pxyz, pgrey, pkeep = prev.crops[cam]
-            found = []
-            for grey, keep in ((pgrey, pkeep), (_grey(c["tex"]), c["keep"])):
-                mask = cv2.erode(keep.astype(np.uint8), np.ones((9, 9), np.uint8))
-                kp, des = orb.detectAndCompute(np.clip(grey, 0, 255).astype(np.uint8), mask)
-                found.append((kp, des))
-            (kp0, d0), (kp1, d1) = found
-            if d0 is None or d1 is None or len(kp0) < 3 or len(kp1) < 3:
+            if cam not in prev.features:
+                prev.features[cam] = detect(pgrey, pkeep)
+            if prev.features[cam] is None or features[cam] is None:
                 continue
+            (pt0, d0), (pt1, d1) = prev.features[cam], features[cam]
             matches = matcher.match(d0, d1)
             if not matches:
                 continue
-            i0 = np.array([kp0[m.queryIdx].pt for m in matches])
-            i1 = np.array([kp1[m.trainIdx].pt for m in matches])
+            i0 = pt0[[m.queryIdx for m in matches]]
+            i1 = pt1[[m.trainIdx for m in matches]]
             r0, r1 = np.rint(i0).astype(int), np.rint(i1).astype(int)
             p0 = pxyz[r0[:, 1], r0[:, 0]]
             p1 = c["xyz"][r1[:, 1], r1[:, 0]]
@@ -501,20 +536,22 @@ class TemporalFuser:
                 continue
             (pu0, pv0), pxyz, pgrey, pkeep = prev.crops[cam]
             u0, v0 = c["box"][:2]
-            vs, us = np.nonzero(pkeep)
+            s = opt.flow_stride
+            # the flow solves every s-th pixel only: the motion is needed there only
+            sub = np.zeros_like(pkeep)
+            sub[::s, ::s] = pkeep[::s, ::s]
+            vs, us = np.nonzero(sub)
             p = pxyz[vs, us]
             uv = project_rays(c["H"], reg_field(p), self.centres[cam]) - [u0, v0]
             uv_map = np.full(pkeep.shape + (2,), np.nan, np.float32)
             uv_map[vs, us] = uv
             # pixels of the newest frame with a reference range: where the correspondence can be read
             have_ref = np.isfinite(c["ref"])
-            s = opt.flow_stride
-            uv_new, ok = texture_flow(pgrey, pkeep, _grey(c["tex"]), have_ref, uv_map, window_px=opt.flow_window_px,
+            uv_new, ok = texture_flow(pgrey, pkeep, c["grey"], have_ref, uv_map, window_px=opt.flow_window_px,
                                       stride=s)
-            pick = (vs % s == 0) & (us % s == 0)
-            pick[pick] = ok[vs[pick] // s, us[pick] // s]
+            pick = ok[vs // s, us // s]
             uvp = uv_new[vs[pick] // s, us[pick] // s].astype(np.float64)
-            rng_, _ = _sample_reference(c["ref"], uvp[:, 0], uvp[:, 1])
+            rng_, _ = sample_maps(c["ref"], uvp[:, 0], uvp[:, 1])
             fin = np.isfinite(rng_)
             pix = np.stack([uvp[fin, 0] + u0, uvp[fin, 1] + v0, np.ones(int(fin.sum()))], 1)
             rays = pix @ np.linalg.inv(c["H"]).T
@@ -534,7 +571,7 @@ class TemporalFuser:
         for cam, c in cams.items():
             u0, v0 = c["box"][:2]
             uv = project_rays(c["H"], points, self.centres[cam])
-            refv, slope = _sample_reference(c["ref"], uv[:, 0] - u0, uv[:, 1] - v0)
+            refv, slope = sample_maps(c["ref"], uv[:, 0] - u0, uv[:, 1] - v0)
             ok = np.isfinite(refv)
             rng_ = np.linalg.norm(points - self.centres[cam], axis=1)
             seen |= ok
@@ -542,24 +579,6 @@ class TemporalFuser:
         if not seen.any():
             return 0.0
         return float(agree.sum() / seen.sum())
-
-
-def _nearest_corner_gap(img: np.ndarray, u: np.ndarray, v: np.ndarray, value: np.ndarray) -> np.ndarray:
-    """Smallest |value - corner| over the finite of the four ``img`` pixels around each (u, v) (crop pixel
-    coordinates, any shape); NaN where none is finite or (u, v) is outside."""
-    h, w = img.shape
-    j0 = np.floor(u).astype(np.int64)
-    i0 = np.floor(v).astype(np.int64)
-    gap = np.full(u.shape, np.inf, np.float32)
-    for di in (0, 1):
-        for dj in (0, 1):
-            ii, jj = i0 + di, j0 + dj
-            inside = (ii >= 0) & (ii < h) & (jj >= 0) & (jj < w)
-            corner = np.where(inside, img[np.clip(ii, 0, h - 1), np.clip(jj, 0, w - 1)], np.nan)
-            d = np.abs(value - corner)
-            gap = np.where(np.isfinite(d), np.minimum(gap, d), gap)
-    gap[~np.isfinite(gap)] = np.nan
-    return gap
 
 
 def _grey(texture: np.ndarray) -> np.ndarray:
@@ -625,25 +644,3 @@ def _noise_mm(rng_map: np.ndarray) -> float | None:
     return min(ests) if ests else None
 
 
-def _sample_reference(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Bilinear ``img`` at (u, v) (crop pixel coordinates), nearest pixel where a corner is NaN, NaN
-    outside; and the largest step between the four corners (how much a sub-pixel error can change it)."""
-    h, w = img.shape
-    ok = np.isfinite(u) & np.isfinite(v) & (u > -0.5) & (u < w - 0.5) & (v > -0.5) & (v < h - 0.5)
-    uu = np.clip(np.where(ok, u, 0), 0, w - 1.000001)
-    vv = np.clip(np.where(ok, v, 0), 0, h - 1.000001)
-    j0 = np.minimum(np.floor(uu).astype(np.int64), w - 2) if w > 1 else np.zeros(len(u), np.int64)
-    i0 = np.minimum(np.floor(vv).astype(np.int64), h - 2) if h > 1 else np.zeros(len(u), np.int64)
-    j1, i1 = np.minimum(j0 + 1, w - 1), np.minimum(i0 + 1, h - 1)
-    fu, fv = uu - j0, vv - i0
-    c00, c01, c10, c11 = img[i0, j0], img[i0, j1], img[i1, j0], img[i1, j1]
-    bil = (1 - fv) * ((1 - fu) * c00 + fu * c01) + fv * ((1 - fu) * c10 + fu * c11)
-    corners = np.stack([c00, c01, c10, c11])
-    fin = np.isfinite(corners)
-    hi = np.where(fin, corners, -np.inf).max(0)
-    lo = np.where(fin, corners, np.inf).min(0)
-    slope = np.where(fin.any(0), hi - lo, 0.0)
-    near = img[np.rint(vv).astype(np.int64), np.rint(uu).astype(np.int64)]
-    out = np.where(np.isfinite(bil), bil, near).astype(np.float32)
-    out[~ok] = np.nan
-    return out, slope.astype(np.float32)

@@ -100,30 +100,139 @@ class DisplacementField:
                              self.t.astype(np.float32), np.ascontiguousarray(self.centres, np.float32),
                              np.ascontiguousarray(self.coeffs, np.float32), np.float32(-0.5 / self.beta_mm**2), out)
 
+    def on_grid(self, xyz: np.ndarray, valid: np.ndarray, stride: int = 4, tol_mm: float = 0.5) -> np.ndarray:
+        """Move the points of an organised map ((H, W, 3) mm, ``valid`` (H, W) bool); (H, W, 3) float32,
+        NaN where not valid.
+
+        The kernel part of the motion is evaluated exactly only on every ``stride``-th pixel (each axis) and
+        interpolated bilinearly in between, where the pixel lies within ``tol_mm`` of the bilinear blend
+        of its cell's corner points (a smooth patch: the interpolation error is at most about
+        ``tol_mm`` times the field's gradient, which is small on the kernel's scale); elsewhere (depth
+        steps, borders, a corner without data) it is evaluated exactly.  The rigid part is always exact.
+        """
+        xyz = np.asarray(xyz)
+        if xyz.ndim != 3 or xyz.shape[2] != 3 or valid.shape != xyz.shape[:2]:
+            raise ValueError(f"xyz must be (H, W, 3) and valid (H, W), got {xyz.shape} and {valid.shape}")
+        if int(stride) != stride or stride < 1:
+            raise ValueError(f"stride must be an integer >= 1, got {stride}")
+        out = np.full(xyz.shape, np.nan, np.float32)
+        ok = np.ascontiguousarray(valid & np.all(np.isfinite(xyz), axis=2))
+        _field_grid_kernel(np.ascontiguousarray(xyz, np.float32), ok, int(stride), np.float32(tol_mm),
+                           self.R.astype(np.float32), self.t.astype(np.float32),
+                           np.ascontiguousarray(self.centres, np.float32), np.ascontiguousarray(self.coeffs, np.float32),
+                           np.float32(-0.5 / self.beta_mm**2), out)
+        return out
+
+
+@numba.njit(cache=True, fastmath=True, nogil=True, inline="always")
+def _rigid(R, t, x0, x1, x2):
+    return (R[0, 0] * x0 + R[0, 1] * x1 + R[0, 2] * x2 + t[0], R[1, 0] * x0 + R[1, 1] * x1 + R[1, 2] * x2 + t[1],
+            R[2, 0] * x0 + R[2, 1] * x1 + R[2, 2] * x2 + t[2])
+
+
+@numba.njit(cache=True, fastmath=True, nogil=True, inline="always")
+def _kernel_sum(c, k, inv, q0, q1, q2):
+    a0 = np.float32(0.0)
+    a1 = np.float32(0.0)
+    a2 = np.float32(0.0)
+    for m in range(c.shape[0]):
+        d0 = q0 - c[m, 0]
+        d1 = q1 - c[m, 1]
+        d2 = q2 - c[m, 2]
+        g = np.exp((d0 * d0 + d1 * d1 + d2 * d2) * inv)
+        a0 += g * k[m, 0]
+        a1 += g * k[m, 1]
+        a2 += g * k[m, 2]
+    return a0, a1, a2
+
 
 @numba.njit(cache=True, parallel=True, fastmath=True, nogil=True)
 def _field_kernel(p, R, t, c, k, inv, out):
     # q = R p + t, then q + sum_l exp(-|q - c_l|^2 / 2 beta^2) k_l, one pass per point (no (N, L) matrix)
-    n, L = p.shape[0], c.shape[0]
+    n = p.shape[0]
     for i in numba.prange(n):
-        q0 = R[0, 0] * p[i, 0] + R[0, 1] * p[i, 1] + R[0, 2] * p[i, 2] + t[0]
-        q1 = R[1, 0] * p[i, 0] + R[1, 1] * p[i, 1] + R[1, 2] * p[i, 2] + t[1]
-        q2 = R[2, 0] * p[i, 0] + R[2, 1] * p[i, 1] + R[2, 2] * p[i, 2] + t[2]
-        a0 = np.float32(0.0)
-        a1 = np.float32(0.0)
-        a2 = np.float32(0.0)
-        for m in range(L):
-            d0 = q0 - c[m, 0]
-            d1 = q1 - c[m, 1]
-            d2 = q2 - c[m, 2]
-            g = np.exp((d0 * d0 + d1 * d1 + d2 * d2) * inv)
-            a0 += g * k[m, 0]
-            a1 += g * k[m, 1]
-            a2 += g * k[m, 2]
+        q0, q1, q2 = _rigid(R, t, p[i, 0], p[i, 1], p[i, 2])
+        a0, a1, a2 = _kernel_sum(c, k, inv, q0, q1, q2)
         out[i, 0] = q0 + a0
         out[i, 1] = q1 + a1
         out[i, 2] = q2 + a2
     return out
+
+
+@numba.njit(cache=True, parallel=True, fastmath=True, nogil=True)
+def _field_grid_kernel(p, ok, s, tol, R, t, c, k, inv, out):
+    H, W = ok.shape
+    hn, wn = (H - 1) // s + 1, (W - 1) // s + 1
+    # exact kernel part on the lattice of every s-th pixel
+    node = np.zeros((hn, wn, 3), np.float32)
+    for a in numba.prange(hn):
+        for b in range(wn):
+            i, j = a * s, b * s
+            if ok[i, j]:
+                q0, q1, q2 = _rigid(R, t, p[i, j, 0], p[i, j, 1], p[i, j, 2])
+                g0, g1, g2 = _kernel_sum(c, k, inv, q0, q1, q2)
+                node[a, b, 0] = g0
+                node[a, b, 1] = g1
+                node[a, b, 2] = g2
+    tol2 = tol * tol
+    for i in numba.prange(H):
+        a = i // s
+        fi = np.float32(i - a * s) / s
+        a1 = min(a + 1, hn - 1)
+        for j in range(W):
+            if not ok[i, j]:
+                continue
+            b = j // s
+            fj = np.float32(j - b * s) / s
+            b1 = min(b + 1, wn - 1)
+            q0, q1, q2 = _rigid(R, t, p[i, j, 0], p[i, j, 1], p[i, j, 2])
+            # corners the blend needs (a weight-0 corner may be missing); beyond the last lattice line: exact
+            need_a1 = fi > 0
+            need_b1 = fj > 0
+            blend = not ((need_a1 and a1 * s <= i) or (need_b1 and b1 * s <= j))
+            if blend:
+                blend = ok[a * s, b * s] and (not need_b1 or ok[a * s, b1 * s]) and (not need_a1 or ok[a1 * s, b * s]) \
+                    and (not (need_a1 and need_b1) or ok[a1 * s, b1 * s])
+            g0 = np.float32(0.0)
+            g1 = np.float32(0.0)
+            g2 = np.float32(0.0)
+            if blend:
+                w00 = (1 - fi) * (1 - fj)
+                w01 = (1 - fi) * fj
+                w10 = fi * (1 - fj)
+                w11 = fi * fj
+                e2 = np.float32(0.0)
+                for d in range(3):
+                    x = w00 * p[a * s, b * s, d]
+                    if need_b1:
+                        x += w01 * p[a * s, b1 * s, d]
+                    if need_a1:
+                        x += w10 * p[a1 * s, b * s, d]
+                    if need_a1 and need_b1:
+                        x += w11 * p[a1 * s, b1 * s, d]
+                    e = x - p[i, j, d]
+                    e2 += e * e
+                blend = e2 <= tol2
+            if blend:
+                for d in range(3):
+                    x = w00 * node[a, b, d]
+                    if need_b1:
+                        x += w01 * node[a, b1, d]
+                    if need_a1:
+                        x += w10 * node[a1, b, d]
+                    if need_a1 and need_b1:
+                        x += w11 * node[a1, b1, d]
+                    if d == 0:
+                        g0 = x
+                    elif d == 1:
+                        g1 = x
+                    else:
+                        g2 = x
+            else:
+                g0, g1, g2 = _kernel_sum(c, k, inv, q0, q1, q2)
+            out[i, j, 0] = q0 + g0
+            out[i, j, 1] = q1 + g1
+            out[i, j, 2] = q2 + g2
 
 
 @dataclass(frozen=True, eq=False)

@@ -65,12 +65,15 @@ class SuperResOptions:
 class SuperResResult:
     """image : (C, Hh, Wh) float32 HR channels; valid : (Hh, Wh) bool; origin : (u0, v0) camera pixel of
     HR pixel (0, 0)'s reference; scale : HR pixels per camera pixel.  HR pixel (i, j) sits at camera
-    coordinates ``u = u0 + (j + 0.5) / scale - 0.5``, ``v = v0 + (i + 0.5) / scale - 0.5``."""
+    coordinates ``u = u0 + (j + 0.5) / scale - 0.5``, ``v = v0 + (i + 0.5) / scale - 0.5``.
+    shift_add : (Cs, Hh, Wh) float32, the weighted shift-and-add of the ``shift_add`` channels (NaN where not
+    valid), or None."""
 
     image: np.ndarray
     valid: np.ndarray
     origin: tuple[float, float]
     scale: float
+    shift_add: np.ndarray | None = None
 
     def camera_coords(self) -> tuple[np.ndarray, np.ndarray]:
         """(Hh, Wh) float64 camera-grid u and v of every HR pixel centre."""
@@ -106,38 +109,26 @@ def _data_grad(x, i0, j0, fi, fj, z, w, eps, grad):
 
 
 @njit(cache=True, parallel=True, fastmath=True)
-def _btv_grad(x, mask, shifts, coef, eps, lam, grad):
-    # gradient of lam * sum_p sum_s coef_s rho(x_p - x_{p+s}) over pairs of supported pixels; shifts holds
-    # one of each (s, -s) pair: the pair's derivative is computed once and given to both ends
+def _btv_grad(x, trend, mask, shifts, coef, eps, lam, grad):
+    # gradient of lam * sum_p sum_s coef_s rho(y_p - y_{p+s}), y = x - trend, over pairs of supported pixels;
+    # shifts holds one of each (s, -s) pair; each pixel gathers the derivative of its pairs with p + s and
+    # p - s itself (twice the square roots of a scatter, but one pass and no buffer per shift)
     C, H, W = x.shape
     S = shifts.shape[0]
-    g = np.zeros((S, C, H, W), np.float32)
     for i in prange(H):
         for j in range(W):
             if not mask[i, j]:
                 continue
             for s in range(S):
-                ii = i + shifts[s, 0]
-                jj = j + shifts[s, 1]
-                if ii < 0 or ii >= H or jj < 0 or jj >= W or not mask[ii, jj]:
-                    continue
-                k = np.float32(4.0) * lam * coef[s]     # both orderings of the pair, both ends
-                for c in range(C):
-                    d = x[c, i, j] - x[c, ii, jj]
-                    g[s, c, i, j] = k * d / np.sqrt(d * d + eps[c] * eps[c])
-    for i in prange(H):
-        for j in range(W):
-            if not mask[i, j]:
-                continue
-            for s in range(S):
-                ii = i - shifts[s, 0]
-                jj = j - shifts[s, 1]
-                inside = 0 <= ii < H and 0 <= jj < W
-                for c in range(C):
-                    acc = g[s, c, i, j]
-                    if inside:
-                        acc -= g[s, c, ii, jj]
-                    grad[c, i, j] += np.float32(0.5) * acc
+                k = np.float32(2.0) * lam * coef[s]
+                for sign in (1, -1):
+                    ii = i + sign * shifts[s, 0]
+                    jj = j + sign * shifts[s, 1]
+                    if ii < 0 or ii >= H or jj < 0 or jj >= W or not mask[ii, jj]:
+                        continue
+                    for c in range(C):
+                        d = (x[c, i, j] - trend[c, i, j]) - (x[c, ii, jj] - trend[c, ii, jj])
+                        grad[c, i, j] += k * d / np.sqrt(d * d + eps[c] * eps[c])
 
 
 @njit(cache=True, parallel=True)
@@ -204,7 +195,8 @@ def _masked_blur(x: np.ndarray, mask: np.ndarray, sigma: float) -> np.ndarray:
 
 
 def super_resolve(uv: np.ndarray, values: np.ndarray, weights: np.ndarray, box: tuple[int, int, int, int],
-                  eps: np.ndarray, options: SuperResOptions | None = None) -> SuperResResult:
+                  eps: np.ndarray, options: SuperResOptions | None = None,
+                  shift_add: np.ndarray | None = None) -> SuperResResult:
     """Fuse scattered samples of C channels into one HR image over a camera-grid box.
 
     Parameters
@@ -216,10 +208,13 @@ def super_resolve(uv: np.ndarray, values: np.ndarray, weights: np.ndarray, box: 
     eps : (C,) float ndarray > 0, per-channel noise scale (same unit as the channel) where the data and
         prior penalties turn from quadratic to L1.
     options : SuperResOptions.
+    shift_add : optional (N, Cs) float ndarray, more channels of the same samples (e.g. texture) that only get
+        the weighted shift-and-add (with ``weights``; no reweighting, no prior), in one scatter with the
+        start of ``values``.
 
     Returns
     -------
-    SuperResResult with ``image`` (C, Hh, Wh) float32 and ``valid`` (Hh, Wh) bool.
+    SuperResResult with ``image`` (C, Hh, Wh) float32, ``valid`` (Hh, Wh) bool and ``shift_add``.
     """
     options = options or SuperResOptions()
     uv = np.asarray(uv, np.float64)
@@ -234,26 +229,35 @@ def super_resolve(uv: np.ndarray, values: np.ndarray, weights: np.ndarray, box: 
         raise ValueError(f"weights must be (N,) with N = {uv.shape[0]}, got {weights.shape}")
     if eps.shape != (values.shape[1],) or not np.all(eps > 0):
         raise ValueError(f"eps must be {values.shape[1]} positive values, got {eps}")
+    Cs = 0
+    if shift_add is not None:
+        shift_add = np.asarray(shift_add, np.float32)
+        if shift_add.ndim != 2 or shift_add.shape[0] != uv.shape[0]:
+            raise ValueError(f"shift_add must be (N, Cs) with N = {uv.shape[0]}, got {shift_add.shape}")
+        Cs = shift_add.shape[1]
+        values = np.concatenate([values, shift_add], axis=1)
     u0, v0, bw, bh = (int(b) for b in box)
     if bw <= 0 or bh <= 0:
         raise ValueError(f"box must have a positive width and height, got {box}")
     s = float(options.scale)
     W, H = max(int(round(bw * s)), 2), max(int(round(bh * s)), 2)
-    C = values.shape[1]
+    C = values.shape[1] - Cs
 
     # HR coordinates; keep samples whose 2x2 bilinear footprint lies inside the grid
     jj = (uv[:, 0] - u0 + 0.5) * s - 0.5
     ii = (uv[:, 1] - v0 + 0.5) * s - 0.5
     keep = (np.isfinite(jj) & np.isfinite(ii) & (jj >= 0) & (jj < W - 1) & (ii >= 0) & (ii < H - 1)
             & (weights > 0) & np.all(np.isfinite(values), axis=1))
-    jj, ii, z, w = jj[keep], ii[keep], values[keep].T.copy(), weights[keep]
+    jj, ii, z_all, w = jj[keep], ii[keep], values[keep].T.copy(), weights[keep]
+    z = z_all[:C]
     j0 = np.floor(jj).astype(np.int64)
     i0 = np.floor(ii).astype(np.int64)
     fj = (jj - j0).astype(np.float32)
     fi = (ii - i0).astype(np.float32)
 
     if len(w) == 0:
-        return SuperResResult(np.full((C, H, W), np.nan, np.float32), np.zeros((H, W), bool), (u0, v0), s)
+        return SuperResResult(np.full((C, H, W), np.nan, np.float32), np.zeros((H, W), bool), (u0, v0), s,
+                              np.full((Cs, H, W), np.nan, np.float32) if Cs else None)
 
     _, den = _scatter(H, W, i0, j0, fi, fj, z[:0], w)
     sigma = max(0.5 * s, 0.5)
@@ -264,20 +268,24 @@ def super_resolve(uv: np.ndarray, values: np.ndarray, weights: np.ndarray, box: 
     # solve every pixel a sample touches (predictions must not read unsolved pixels), return the supported
     mask = valid | (den > 0)
 
-    def shift_and_add(wk):
-        # normalised convolution of the samples with weights wk (N,); unblurred where dense enough
+    def shift_and_add(wk, z=z):
+        # normalised convolution of the samples z (C', N) with weights wk (N,); unblurred where dense enough
         n, d = _scatter(H, W, i0, j0, fi, fj, z, wk)
         db = cv2.GaussianBlur(d, (ksize, ksize), sigma)
         hit = d > 0.5 * one_frame
-        out = np.empty((C, H, W), np.float32)
-        for c in range(C):
+        out = np.empty((len(z), H, W), np.float32)
+        for c in range(len(z)):
             out[c] = cv2.GaussianBlur(n[c], (ksize, ksize), sigma) / np.maximum(db, 1e-12)
             out[c][hit] = n[c][hit] / d[hit]
         return out
 
     # robust start: shift-and-add, then a few Cauchy reweightings (an outlier's weight falls as 1/r^2), so
     # that the descent starts near the inliers' solution instead of having to travel out of an outlier
-    x = shift_and_add(w)
+    x = shift_and_add(w, z_all)
+    plain = None
+    if Cs:
+        x, plain = x[:C].copy(), x[C:]
+        plain[:, ~valid] = np.nan
     for _ in range(options.robust_passes):
         r = (_predict(x, i0, j0, fi, fj) - z) / (2.0 * eps[:, None])
         x = shift_and_add((w / (1.0 + np.sum(r * r, axis=0))).astype(np.float32))
@@ -306,8 +314,8 @@ def super_resolve(uv: np.ndarray, values: np.ndarray, weights: np.ndarray, box: 
         grad.fill(0.0)
         _data_grad(x, i0, j0, fi, fj, z, w, eps, grad)
         if lam > 0:
-            _btv_grad(x - trend, mask, shifts, coef, eps, lam, grad)
+            _btv_grad(x, trend, mask, shifts, coef, eps, lam, grad)
         x -= grad * inv_diag[None] * eps[:, None, None]
         x[:, ~mask] = 0.0
     x[:, ~valid] = np.nan
-    return SuperResResult(x, valid, (u0, v0), s)
+    return SuperResResult(x, valid, (u0, v0), s, plain)

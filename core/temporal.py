@@ -167,14 +167,32 @@ def _masked_blur(img: np.ndarray, mask: np.ndarray, sigma: float) -> np.ndarray:
 
 def _masked_highpass(img: np.ndarray, mask: np.ndarray, sigma: float) -> np.ndarray:
     """``img`` minus its Gaussian low-pass over ``mask`` (normalised convolution), 0 outside the mask:
-    removes shading and exposure changes, keeps the texture."""
+    removes shading and exposure changes, keeps the texture.  A wide low-pass is computed on a grid
+    ``f`` times coarser (area means, then a Gaussian of sigma / f, then bilinear back up): the variance
+    the area means add, f^2 / 12 px^2, is small against sigma^2, and the kernel is f^2 times cheaper."""
     import cv2
 
-    k = int(2 * np.ceil(3 * sigma) + 1)
     m = mask.astype(np.float32)
-    num = cv2.GaussianBlur(np.where(mask, img, 0).astype(np.float32), (k, k), sigma)
-    den = cv2.GaussianBlur(m, (k, k), sigma)
-    out = img.astype(np.float32) - num / np.maximum(den, 1e-6)
+    num = np.where(mask, img, 0).astype(np.float32)
+    h, w = mask.shape
+    f = int(sigma // 5)
+    if f >= 2 and h >= 4 * f and w >= 4 * f:
+        hs, ws = -(-h // f), -(-w // f)
+        # pad to a multiple of f so that the coarse grid's pixels are exact f x f blocks
+        pad = ((0, hs * f - h), (0, ws * f - w))
+        num = cv2.resize(np.pad(num, pad), (ws, hs), interpolation=cv2.INTER_AREA)
+        m = cv2.resize(np.pad(m, pad), (ws, hs), interpolation=cv2.INTER_AREA)
+        sig = sigma / f
+        k = int(2 * np.ceil(3 * sig) + 1)
+        low = cv2.GaussianBlur(num, (k, k), sig) / np.maximum(cv2.GaussianBlur(m, (k, k), sig), 1e-6)
+        # coarse pixel c covers fine pixels c f .. c f + f - 1: its centre is at fine (c + 0.5) f - 0.5
+        mx = ((np.arange(w, dtype=np.float32) + 0.5) / f - 0.5)[None, :].repeat(h, 0)
+        my = ((np.arange(h, dtype=np.float32) + 0.5) / f - 0.5)[:, None].repeat(w, 1)
+        low = cv2.remap(low, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    else:
+        k = int(2 * np.ceil(3 * sigma) + 1)
+        low = cv2.GaussianBlur(num, (k, k), sigma) / np.maximum(cv2.GaussianBlur(m, (k, k), sigma), 1e-6)
+    out = img.astype(np.float32) - low
     out[~mask] = 0.0
     return out
 
@@ -262,3 +280,101 @@ def texture_flow(template: np.ndarray, template_mask: np.ndarray, image: np.ndar
     out = (base + g).astype(np.float32)
     out[~ok] = np.nan
     return out, ok
+
+
+# ----------------------------------------------------------------------------------------------------
+# sampling organised maps at scattered positions
+# ----------------------------------------------------------------------------------------------------
+
+@njit(cache=True, parallel=True, fastmath=False)
+def _sample_maps(imgs, u, v, out, slope):
+    K, h, w = imgs.shape
+    for n in prange(u.shape[0]):
+        un = u[n]
+        vn = v[n]
+        if not (un > -0.5 and un < w - 0.5 and vn > -0.5 and vn < h - 0.5):   # also False for NaN
+            for k in range(K):
+                out[k, n] = np.nan
+            slope[n] = 0.0
+            continue
+        uu = min(max(un, 0.0), w - 1.000001)
+        vv = min(max(vn, 0.0), h - 1.000001)
+        j0 = min(int(np.floor(uu)), w - 2) if w > 1 else 0
+        i0 = min(int(np.floor(vv)), h - 2) if h > 1 else 0
+        j1 = min(j0 + 1, w - 1)
+        i1 = min(i0 + 1, h - 1)
+        fu = uu - j0
+        fv = vv - i0
+        jn = int(np.rint(uu))
+        inn = int(np.rint(vv))
+        for k in range(K):
+            c00 = imgs[k, i0, j0]
+            c01 = imgs[k, i0, j1]
+            c10 = imgs[k, i1, j0]
+            c11 = imgs[k, i1, j1]
+            bil = (1 - fv) * ((1 - fu) * c00 + fu * c01) + fv * ((1 - fu) * c10 + fu * c11)
+            out[k, n] = bil if np.isfinite(bil) else imgs[k, inn, jn]
+            if k == 0:
+                hi = -np.inf
+                lo = np.inf
+                for cv in (c00, c01, c10, c11):
+                    if np.isfinite(cv):
+                        hi = max(hi, cv)
+                        lo = min(lo, cv)
+                slope[n] = hi - lo if hi >= lo else 0.0
+
+
+def sample_maps(imgs: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bilinear samples of organised maps at scattered (u, v) (pixel coordinates, (N,) each).
+
+    imgs : (K, h, w) (or (h, w)) float, NaN where a map has no value.  Where a corner of the bilinear cell is
+    NaN the nearest pixel's value is used instead; outside the maps the result is NaN.
+    Returns (K, N) (or (N,)) float32 values, and (N,) float32 the largest step between the four corners
+    of the first map (how much a sub-pixel error in (u, v) can change it; 0 outside or without a corner).
+    """
+    single = np.ndim(imgs) == 2
+    imgs = np.ascontiguousarray(np.asarray(imgs, np.float32).reshape((-1,) + np.shape(imgs)[-2:]))
+    u = np.ascontiguousarray(u, np.float64).ravel()
+    v = np.ascontiguousarray(v, np.float64).ravel()
+    if u.shape != v.shape:
+        raise ValueError(f"u and v must have the same size, got {u.shape} and {v.shape}")
+    out = np.empty((imgs.shape[0], len(u)), np.float32)
+    slope = np.empty(len(u), np.float32)
+    _sample_maps(imgs, u, v, out, slope)
+    return (out[0] if single else out), slope
+
+
+@njit(cache=True, parallel=True)
+def _nearest_gap(img, u, v, value, out):
+    h, w = img.shape
+    for n in prange(u.shape[0]):
+        out[n] = np.nan
+        if not (np.isfinite(u[n]) and np.isfinite(v[n])):
+            continue
+        j0 = int(np.floor(u[n]))
+        i0 = int(np.floor(v[n]))
+        gap = np.inf
+        for di in range(2):
+            for dj in range(2):
+                ii = i0 + di
+                jj = j0 + dj
+                if 0 <= ii < h and 0 <= jj < w:
+                    d = abs(value[n] - img[ii, jj])
+                    if np.isfinite(d):
+                        gap = min(gap, d)
+        if np.isfinite(gap):
+            out[n] = gap
+
+
+def nearest_corner_gap(img: np.ndarray, u: np.ndarray, v: np.ndarray, value: np.ndarray) -> np.ndarray:
+    """Smallest |value - corner| over the finite of the four ``img`` pixels around each (u, v) (pixel
+    coordinates, (N,) each); NaN where none is finite or (u, v) is outside.  (N,) float32."""
+    img = np.ascontiguousarray(img, np.float32)
+    u = np.ascontiguousarray(u, np.float64).ravel()
+    v = np.ascontiguousarray(v, np.float64).ravel()
+    value = np.ascontiguousarray(value, np.float32).ravel()
+    if not (u.shape == v.shape == value.shape):
+        raise ValueError(f"u, v and value must have the same size, got {u.shape}, {v.shape}, {value.shape}")
+    out = np.empty(len(u), np.float32)
+    _nearest_gap(img, u, v, value, out)
+    return out
