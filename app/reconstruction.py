@@ -32,8 +32,8 @@ from .core.projector import (
     match_with_projector,
     projector_disparity,
     refit_projector_model,
-    slip_separation,
     right_only_pixels,
+    slip_separation,
     unoccluded,
 )
 from .core.records import DenseMaps, PointCloud, StereoFrame
@@ -340,16 +340,15 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
             row_match = match
     do = o.dense_options
 
-    def phases() -> dict[str, HalfPeriodPhase]:
-        return {c: half_period_phase(fms[c].sine, cross[c], do, fms[c].modulation, o.min_modulation)
-                for c in ("left", "right")}
+    def phase_of(c: str) -> HalfPeriodPhase:
+        return half_period_phase(fms[c].sine, cross[c], do, fms[c].modulation, o.min_modulation)
 
     ph_early = None
     if match is None:
         # the search runs on this thread alone: the intra-fringe phases (they need no match) meanwhile
         # on the pool's
         if nt >= 2 and o.dense:
-            ph_early = _pool().submit(phases)
+            ph_early = _pool().submit(lambda: {c: phase_of(c) for c in ("left", "right")})
         try:
             match, row_match = match_crossings(cross["left"], cross["right"], fms["left"].white, fms["right"].white,
                                                mo, coarse_rows=o.coarse_rows,
@@ -410,7 +409,7 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     if ph_early is not None:
         ph = ph_early.result()
     else:
-        ph = per_view(lambda c: half_period_phase(fms[c].sine, cross[c], do, fms[c].modulation, o.min_modulation))
+        ph = per_view(phase_of)
     clock.lap("dense_phase")
     single = {}
     if orders:
