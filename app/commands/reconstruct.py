@@ -80,9 +80,9 @@ def run(args: argparse.Namespace) -> int:
         if result.axis is not None:
             d = result.axis.direction
             axis = f"; projector axis ({d[0]:+.4f}, {d[1]:+.4f}, {d[2]:+.4f}) from {result.axis.n_planes} planes"
-        tqdm.write(f"frame {index:06d}: {len(result.sparse)} sparse, {len(result.cloud)} dense "
-                   f"({result.single_view_points} seen by one camera only)"
-                   f"{f', {len(cloud)} fused' if fuser is not None else ''} points; "
+        tqdm.write(f"frame {index:06d}: {len(result.sparse)} sparse, {len(result.cloud)} dense"
+                   f"{f', {len(cloud)} fused' if fuser is not None else ''} points "
+                   f"({result.single_view_points} dense seen by one camera only); "
                    f"{t.get('total', 0):.0f} ms ({stages}){axis}")
         # with --temporal the mesh is the fused model (its finer grid), else the spatial one
         maps = fuser.last.maps if fuser is not None and fuser.last.fused else result.maps
