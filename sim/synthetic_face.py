@@ -99,6 +99,14 @@ class SyntheticFace:
     def domain(self, a, b) -> np.ndarray:
         return (a / (self.width_mm / 2)) ** 2 + (b / (self.height_mm / 2)) ** 2 < 0.92
 
+    def material_grid(self, step_mm: float) -> tuple[np.ndarray, np.ndarray]:
+        """Material coordinates (a, b) of a square grid of spacing ``step_mm`` over the face, (N,) each."""
+        ga = np.arange(-self.width_mm / 2, self.width_mm / 2, step_mm)
+        gb = np.arange(-self.height_mm / 2, self.height_mm / 2, step_mm)
+        A, B = np.meshgrid(ga, gb)
+        keep = self.domain(A, B)
+        return A[keep], B[keep]
+
     def _expression(self, a, b, t):
         amp = self.expression_mm * np.sin(t * self.expression_rate)
         g = lambda x0, y0, sx, sy: np.exp(-((a - x0) / sx) ** 2 - ((b - y0) / sy) ** 2)
@@ -147,11 +155,7 @@ class SyntheticFace:
         # forward z-buffer of a dense material grid gives the visible material point per pixel
         footprint = self.distance_mm / camera.K[0, 0]
         step = footprint / oversample
-        ga = np.arange(-self.width_mm / 2, self.width_mm / 2, step)
-        gb = np.arange(-self.height_mm / 2, self.height_mm / 2, step)
-        A, B = np.meshgrid(ga, gb)
-        keep = self.domain(A, B)
-        A, B = A[keep], B[keep]
+        A, B = self.material_grid(step)
         P = self.surface(A, B, t)
         uv, z = camera.project(P)
         iu, iv = np.rint(uv[:, 0]).astype(np.int64), np.rint(uv[:, 1]).astype(np.int64)
@@ -210,11 +214,7 @@ def surface_distance(face: SyntheticFace, points: np.ndarray, t: float, step_mm:
     """
     from scipy.spatial import cKDTree
 
-    ga = np.arange(-face.width_mm / 2, face.width_mm / 2, step_mm)
-    gb = np.arange(-face.height_mm / 2, face.height_mm / 2, step_mm)
-    A, B = np.meshgrid(ga, gb)
-    keep = face.domain(A, B)
-    A, B = A[keep], B[keep]
+    A, B = face.material_grid(step_mm)
     S = face.surface(A, B, t)
     e = 1e-3
     n = np.cross(face.surface(A + e, B, t) - S, face.surface(A, B + e, t) - S)
