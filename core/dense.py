@@ -820,6 +820,17 @@ def _row6(m, rows, x0, x1, piv, b6):
         b6[x] = b0 if ok else nan
 
 
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _add_tap_pair(dst, k, plus, minus, odd):
+    # dst += k (plus -/+ minus): the taps at +u and -u of an even or odd power of the offset
+    if odd:
+        for x in range(dst.size):
+            dst[x] += k * (plus[x] - minus[x])
+    else:
+        for x in range(dst.size):
+            dst[x] += k * (plus[x] + minus[x])
+
+
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _fit_kernel(qp, qvp, r0, valid, ry, rx, sx, sy, need, exps, idx, piv, c0, out):
     # the weighted local-polynomial fit of every valid pixel, row by row: the window moments
@@ -922,23 +933,9 @@ def _fit_kernel(qp, qvp, r0, valid, ry, rx, sx, sy, need, exps, idx, piv, c0, ou
             vp = qvp[r0 + y + u, c0x:c1x]
             vm = qvp[r0 + y - u, c0x:c1x]
             for bb in range(ncb):
-                kk = ky[bb, ry + u]
-                cr = colq[bb, c0x + pc:c1x + pc]
-                if bb % 2 == 0:
-                    for x in range(n):
-                        cr[x] += kk * (qpl[x] + qm[x])
-                else:
-                    for x in range(n):
-                        cr[x] += kk * (qpl[x] - qm[x])
+                _add_tap_pair(colq[bb, c0x + pc:c1x + pc], ky[bb, ry + u], qpl, qm, bb % 2 == 1)
             for bb in range(nvb):
-                kk = ky[bb, ry + u]
-                cr = colv[bb, c0x + pc:c1x + pc]
-                if bb % 2 == 0:
-                    for x in range(n):
-                        cr[x] += kk * (vp[x] + vm[x])
-                else:
-                    for x in range(n):
-                        cr[x] += kk * (vp[x] - vm[x])
+                _add_tap_pair(colv[bb, c0x + pc:c1x + pc], ky[bb, ry + u], vp, vm, bb % 2 == 1)
         for i in range(nm + nb):
             if i < nm:
                 dst = buf[home[i]]
@@ -958,15 +955,8 @@ def _fit_kernel(qp, qvp, r0, valid, ry, rx, sx, sy, need, exps, idx, piv, c0, ou
                 for x in range(m):
                     dst[x] = 0.0
             for u in range(1, rx + 1):
-                kk = kx[aa, rx + u]
-                sp = src[x0 + pc + u:x1 + pc + u]
-                sm = src[x0 + pc - u:x1 + pc - u]
-                if aa % 2 == 0:
-                    for x in range(m):
-                        dst[x] += kk * (sp[x] + sm[x])
-                else:
-                    for x in range(m):
-                        dst[x] += kk * (sp[x] - sm[x])
+                _add_tap_pair(dst, kx[aa, rx + u], src[x0 + pc + u:x1 + pc + u], src[x0 + pc - u:x1 + pc - u],
+                              aa % 2 == 1)
         if nb == 6:
             _row6(buf, rows6, x0, x1, piv32, b6)
         for x in range(x0, x1):
