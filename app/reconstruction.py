@@ -305,7 +305,15 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     mo = dataclasses.replace(o.match, disparity_range_px=(f * B / far + off, f * B / near + off))
     views_geo = {c: ViewGeometry(0.0 if c == "left" else B, B, f, rect.cx_left if c == "left" else rect.cx_right,
                                  rect.cy, off) for c in ("left", "right")}
-    match = None
+    rows_l = cross["left"].rows
+
+    def triangulated(match: np.ndarray) -> np.ndarray:
+        # (N_left, 3) world points of the matched change-overs, NaN where unmatched
+        pts = rect.triangulate(cross["left"].x, cross["right"].x[np.maximum(match, 0)], rows_l)
+        pts[match < 0] = np.nan
+        return pts
+
+    match, sparse_all = None, None
     if projector is not None and not projector.separation >= o.min_slip_separation:
         projector = None  # it cannot check pairs on this rig (or was fitted on a flat scene): search
     if projector is not None:
@@ -326,8 +334,8 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
         m = match >= 0
         fit = np.nan
         if m.mean() >= 0.5:
-            q = projector.order(rect.to_rect(rect.triangulate(cross["left"].x[m], cross["right"].x[match[m]],
-                                                              cross["left"].rows[m])))
+            sparse_all = triangulated(match)
+            q = projector.order(rect.to_rect(sparse_all[m]))
             fit = float(np.sqrt(np.nanmean((q - np.rint(q)) ** 2)))
         if not m.mean() >= 0.5 or not fit <= max(0.03, 3 * projector.order_rms):
             # the rig changed, or the pencil was not this projector's
@@ -335,7 +343,7 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
                             f"{100 * m.mean():.0f}% of the change-overs" + (f" {fit:.3f} half-periods off its planes"
                                                                            if np.isfinite(fit) else "")
                             + "; searching instead")
-            match, projector = None, None
+            match, projector, sparse_all = None, None, None
         else:
             row_match = match
     do = o.dense_options
@@ -362,9 +370,8 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     if ok.sum() < 10:
         warnings.append(f"frame {frame.index}: no left/right fringe matches")
         return _empty(frame.index, rect, clock, warnings, (h, w))
-    rows_l = cross["left"].rows
-    sparse_all = rect.triangulate(cross["left"].x, cross["right"].x[np.maximum(match, 0)], rows_l)
-    sparse_all[~ok] = np.nan
+    if sparse_all is None:
+        sparse_all = triangulated(match)
     sparse = sparse_all[ok].astype(np.float32)
     clock.lap("triangulate")
 
@@ -535,7 +542,7 @@ def warm_up_single_view() -> None:
 
     model = ProjectorModel(direction=np.array([0.0, 1.0, 0.0]), point=np.array([-120.0, 0.0, 0.0]),
                            e1=np.array([0.0, 0.0, 1.0]), e2=np.array([1.0, 0.0, 0.0]),
-                           coeffs=np.array([0.0, 1000.0, 4.0, 0.0]), order_rms=0.0, n_fringes=8, q_range=(0, 7))
+                           coeffs=np.array([0.0, 1000.0, 4.0, 0.0]), order_rms=0.0, n_fringes=8)
     view = ViewGeometry(0.0, 180.0, 800.0, 320.0, 1.0, 0.0)
     q = np.arange(8.0)
     x = np.tile(800.0 * (-120.0 / 700.0 + q * 0.004) + 320.0, 2)

@@ -32,7 +32,7 @@ class ProjectorModel:
         the subject, so the angles are small).
     coeffs : (4,) the fringe order of an angle, ``q = (c0 cos + c1 sin) / (c2 cos + c3 sin)``.
     order_rms : RMS of the matched change-overs' orders about their integers (half-periods).
-    n_fringes : distinct fringe planes the fit rests on; q_range : (lowest, highest) of their orders.
+    n_fringes : distinct fringe planes the fit rests on.
     separation : how far off its planes (half-periods, median) a stereo pair slipped by one fringe
         period lands (:func:`slip_separation`); NaN until measured.  A projector near the line through
         the two cameras, or a pencil fitted on a flat scene, cannot tell such a slip (small values):
@@ -46,7 +46,6 @@ class ProjectorModel:
     coeffs: np.ndarray
     order_rms: float
     n_fringes: int
-    q_range: tuple[int, int]
     separation: float = float("nan")
 
     def angles(self, points: np.ndarray) -> np.ndarray:
@@ -57,11 +56,6 @@ class ProjectorModel:
     def order(self, points: np.ndarray) -> np.ndarray:
         """(N,) fractional fringe order of (N, 3) points (half-periods)."""
         return _order_of_angle(self.angles(points), self.coeffs)
-
-    def plane(self, q: float) -> tuple[np.ndarray, float]:
-        """The plane of fractional order ``q``: (unit normal, offset), ``normal . X = offset``."""
-        n = _plane_normal(float(q), self.coeffs, self.direction, self.e1, self.e2)
-        return n, float(n @ self.point)
 
 
 def _order_of_angle(theta, c):
@@ -84,6 +78,11 @@ def _plane_normal(q, c, d, e1, e2):
     n[1] = d[2] * r[0] - d[0] * r[2]
     n[2] = d[0] * r[1] - d[1] * r[0]
     return n / np.sqrt(n[0] ** 2 + n[1] ** 2 + n[2] ** 2)
+
+
+def _evenly(idx: np.ndarray, n: int) -> np.ndarray:
+    """At most ``n`` of ``idx``, evenly spread over it."""
+    return idx if idx.size <= n else idx[np.linspace(0, idx.size - 1, n).astype(np.int64)]
 
 
 def _fit_map(theta: np.ndarray, q: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -178,8 +177,7 @@ def fit_projector_model(direction: np.ndarray, point: np.ndarray, points: np.nda
     q_int = np.rint(pred)
     near = np.abs(pred - q_int) < 0.25
     sel = np.flatnonzero(near)
-    if sel.size > max_refine_points:
-        sel = sel[np.linspace(0, sel.size - 1, max_refine_points).astype(np.int64)]
+    sel = _evenly(sel, max_refine_points)
     d, P, e1, e2, coeffs = _refine(d, P, coeffs, e1, pts[fin][sel], q_int[sel])
     v = pts[fin] - P
     pred = _order_of_angle(np.arctan2(v @ e2, v @ e1), coeffs)
@@ -191,7 +189,7 @@ def fit_projector_model(direction: np.ndarray, point: np.ndarray, points: np.nda
     if rms > max_order_rms or ok.mean() < min_inliers:
         return None
     return ProjectorModel(direction=d, point=P, e1=e1, e2=e2, coeffs=coeffs, order_rms=rms,
-                          n_fringes=int(len(centre)), q_range=(int(q.min()), int(q.max())))
+                          n_fringes=int(len(centre)))
 
 
 def refit_projector_model(model: ProjectorModel, points: np.ndarray, max_refine_points: int = 3000,
@@ -209,7 +207,7 @@ def refit_projector_model(model: ProjectorModel, points: np.ndarray, max_refine_
     near = np.flatnonzero(np.abs(pred - q_int) < 0.25)
     if near.size < min_points:
         return model
-    sel = near if near.size <= max_refine_points else near[np.linspace(0, near.size - 1, max_refine_points).astype(np.int64)]
+    sel = _evenly(near, max_refine_points)
     d, P, e1, e2, coeffs = _refine(model.direction, model.point, model.coeffs, model.e1, pts[sel], q_int[sel])
     v = pts[near] - P
     res = _order_of_angle(np.arctan2(v @ e2, v @ e1), coeffs) - q_int[near]
@@ -217,7 +215,7 @@ def refit_projector_model(model: ProjectorModel, points: np.ndarray, max_refine_
     if not rms <= max_order_rms:
         return model
     return ProjectorModel(direction=d, point=P, e1=e1, e2=e2, coeffs=coeffs, order_rms=rms,
-                          n_fringes=int(np.unique(q_int[near]).size), q_range=(int(q_int[near].min()), int(q_int[near].max())))
+                          n_fringes=int(np.count_nonzero(np.bincount((q_int[near] - q_int[near].min()).astype(np.int64)))))
 
 
 def _pencil(params, d0, u, w, P0, c1_ref):
@@ -646,8 +644,7 @@ def slip_separation(model: ProjectorModel, left: Crossings, right: Crossings, ma
     ok = np.flatnonzero(np.asarray(match) >= 0)
     if ok.size == 0:
         return float("nan")
-    if ok.size > samples:
-        ok = ok[np.linspace(0, ok.size - 1, samples).astype(np.int64)]
+    ok = _evenly(ok, samples)
     rows_l = left.rows
     rows_r = right.rows
     g = left_view

@@ -96,7 +96,7 @@ def _row_crossings(xs_rows, pols_rows):
 _CAM = ViewGeometry(camera_x_mm=0.0, baseline_mm=180.0, focal_px=800.0, cx=320.0, cy=240.0, cx_offset=0.0)
 _PENCIL = ProjectorModel(direction=np.array([0.0, 1.0, 0.0]), point=np.array([-120.0, 0.0, 0.0]),
                          e1=np.array([0.0, 0.0, 1.0]), e2=np.array([1.0, 0.0, 0.0]),
-                         coeffs=np.array([0.0, 1000.0, 4.0, 0.0]), order_rms=0.0, n_fringes=12, q_range=(0, 11))
+                         coeffs=np.array([0.0, 1000.0, 4.0, 0.0]), order_rms=0.0, n_fringes=12)
 
 
 def _wall_x(q, z=700.0):
