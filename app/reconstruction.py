@@ -401,10 +401,13 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
         pts_r = np.full((len(cross["right"]), 3), np.nan)
         pts_r[match[ok]] = sparse_rect[ok]
         pts = {"left": sparse_rect, "right": pts_r}
-        labels_of = {"left": lambda: labels, "right": lambda: link_fringe_curves(
-            cross["right"].x, cross["right"].polarity, cross["right"].row_start)}
-        orders = per_view(lambda c: crossing_orders(projector, pts[c], cross[c], fms[c].modulation, views_geo[c],
-                                                    labels_of[c]()))
+
+        def orders_of(c: str) -> np.ndarray:
+            # the right view's fringe curves are linked on its own thread
+            lab = labels if c == "left" else link_fringe_curves(cross[c].x, cross[c].polarity, cross[c].row_start)
+            return crossing_orders(projector, pts[c], cross[c], fms[c].modulation, views_geo[c], lab)
+
+        orders = per_view(orders_of)
     clock.lap("projector")
     if not o.dense:
         cols = np.full((len(sparse), 3), 255, np.uint8)
