@@ -20,8 +20,8 @@ import numpy as np
 
 from .core.axis import ProjectorAxis, estimate_axis, link_fringe_curves
 from .core.dense import DenseOptions, HalfPeriodPhase, half_period_phase, match_dense, smooth_disparity
-from .core.fringes import find_crossings, fringe_maps, sine_lut_from_response
-from .core.fusion import fuse_maps, left_right_consistent, remove_outliers
+from .core.fringes import Crossings, FringeMaps, find_crossings, fringe_maps, sine_lut_from_response
+from .core.fusion import attached, fuse_maps, left_right_consistent, remove_outliers
 from .core.localize import detect_face, finite_box, keep_rows, modulation_mask, region_from
 from .core.matching import MatchOptions, match_crossings
 from .core.projector import (
@@ -52,8 +52,15 @@ class ReconstructionOptions:
     """Everything the spatial reconstruction can be told.
 
     depth_range_mm : (near, far) depths accepted for matches, mm (only bounds the search).
-    min_modulation : fringe modulation ``Ia`` (grey levels) below which pixels are not decoded (2.5: dark
-        hair still decodes, and a black frame does not).
+    min_modulation : fringe modulation ``Ia`` (grey levels) below which pixels are not decoded (2.5: a
+        black frame does not decode).
+    faint_snr, faint_sigma_px : where the local modulation is under ``faint_snr`` times the image's
+        noise (of ``pos - neg``, measured on the rectified view), the fringe signals are averaged along
+        the fringes (Gaussian sigma along and across them, px; see ``average_faint_fringes``) before
+        decoding; 0 decodes every pixel alone.
+    faint_min_modulation : the floor of ``min_modulation`` for averaged pixels (their noise is lower).
+    faint_max_noise_mm : such a pixel is kept where its neighbourhood's depth scatters (before the
+        smoothing) by at most this, RMS: its noise is in pixels, so a coarser camera keeps less.
     use_face : localise the face on the white image (else: the well-modulated region only).
     linearise : "auto" (use rig.response_lut unless the session says the patterns were
         pre-compensated), True, or False.
@@ -73,6 +80,10 @@ class ReconstructionOptions:
 
     depth_range_mm: tuple[float, float] = (150.0, 4000.0)
     min_modulation: float = 2.5
+    faint_snr: float = 7.5
+    faint_sigma_px: tuple[float, float] = (2.0, 0.7)
+    faint_min_modulation: float = 1.0
+    faint_max_noise_mm: float = 0.75
     use_face: bool = True
     linearise: str | bool = "auto"
     coarse_rows: int = 160
@@ -273,14 +284,26 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     # the triplet in one remap
     views = per_view(lambda cam: rectify_images(rect, cam, dict(getattr(frame, cam).items())))
     clock.lap("rectify")
-    fms = per_view(lambda cam: fringe_maps(views[cam]["pos"], views[cam]["neg"], views[cam]["white"], sine_lut))
+
+    def decoded(cam: str) -> FringeMaps:
+        fm = fringe_maps(views[cam]["pos"], views[cam]["neg"], views[cam]["white"], sine_lut, o.faint_snr,
+                         o.faint_sigma_px)
+        if o.faint_snr > 0:
+            # averaged pixels decode down to the lower floor; a pixel left alone needs the higher one
+            # (the stages below take one floor: the lower, and such a pixel's modulation is cleared)
+            low = fm.modulation < o.min_modulation
+            fm.modulation[low if fm.averaged is None else low & ~fm.averaged] = 0.0
+        return fm
+
+    fms = per_view(decoded)
+    floor = min(o.min_modulation, o.faint_min_modulation) if o.faint_snr > 0 else o.min_modulation
     clock.lap("phase")
 
     # the face is looked for in the left view; the right view keeps its lit region on the same rows.
     # The detector (the longest part) runs here while the pool finds both lit regions.
     def lit_masks() -> dict[str, np.ndarray]:
-        return {c: modulation_mask(np.where(inner[c], fms[c].modulation, 0), min_modulation=o.min_modulation)
-                for c in ("left", "right")}
+        return {c: modulation_mask(np.where(inner[c], fms[c].modulation, 0), min_modulation=floor,
+                                   rel_threshold=0.01 if fms[c].averaged is not None else 0.04) for c in ("left", "right")}
 
     face, lit = _both(nt, lambda: detect_face(fms["left"].white) if o.use_face else None, lit_masks)
     regions = {"left": region_from(lit["left"], face)}
@@ -293,7 +316,7 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
         return _empty(frame.index, rect, clock, warnings, (h, w))
 
     # --- sparse: change-overs, row matching, triangulation
-    cross = per_view(lambda c: find_crossings(fms[c], regions[c].mask, min_modulation=o.min_modulation))
+    cross = per_view(lambda c: find_crossings(fms[c], regions[c].mask, min_modulation=floor))
     clock.lap("crossings")
     if min(len(cross["left"]), len(cross["right"])) < 10:
         warnings.append(f"frame {frame.index}: too few fringe change-overs "
@@ -349,7 +372,7 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     do = o.dense_options
 
     def phase_of(c: str) -> HalfPeriodPhase:
-        return half_period_phase(fms[c].sine, cross[c], do, fms[c].modulation, o.min_modulation)
+        return half_period_phase(fms[c].sine, cross[c], do, fms[c].modulation, floor)
 
     ph_early = None
     if match is None:
@@ -378,8 +401,13 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     # --- projector axis from the fringe curves, on the row matcher's matches: the ones grown later
     # (rims, steep sides) are right as a rule, but a slip among them tilts a fringe plane
     labels = link_fringe_curves(cross["left"].x, cross["left"].polarity, cross["left"].row_start)
-    axis_pts = np.where((row_match >= 0)[:, None], sparse_all, np.nan)
-    axis = estimate_axis(axis_pts, labels, min_extent_mm=max(5.0, 0.02 * float(np.ptp(sparse[:, 1]))))
+    # change-overs decoded from averaged signals serve the dense map, not the fits: a slip among them
+    # tilts a plane, and their curves, linked through the hair, join fringes the plain ones keep apart
+    plain = {c: _plain(cross[c], fms[c].averaged) for c in ("left", "right")}
+    fit_ok = (row_match >= 0) & plain["left"] & plain["right"][np.maximum(match, 0)]
+    axis_labels = labels if plain["left"].all() else _subset_labels(cross["left"], plain["left"])
+    axis_pts = np.where(fit_ok[:, None], sparse_all, np.nan)
+    axis = estimate_axis(axis_pts, axis_labels, min_extent_mm=max(5.0, 0.02 * float(np.ptp(sparse[:, 1]))))
     if axis is None:
         warnings.append(f"frame {frame.index}: projector axis not estimated (too few fringe planes)")
     clock.lap("axis")
@@ -392,7 +420,7 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
         projector = refit_projector_model(projector, sparse_rect[ok])
     if projector is None and axis is not None and o.dense:
         projector = fit_projector_model(rect.R1 @ axis.direction, rect.R1 @ axis.point,
-                                        np.where((row_match >= 0)[:, None], sparse_rect, np.nan), cross["left"])
+                                        np.where(fit_ok[:, None], sparse_rect, np.nan), cross["left"])
     if projector is not None:
         # whether the next frames may match against it
         projector = dataclasses.replace(projector, separation=slip_separation(projector, cross["left"], cross["right"],
@@ -424,7 +452,7 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     single = {}
     if orders:
         single = per_view(lambda c: projector_disparity(projector, ph[c], orders[c], fms[c].modulation,
-                                                        o.min_modulation, views_geo[c], o.depth_range_mm))
+                                                        floor, views_geo[c], o.depth_range_mm))
         clock.lap("single_view")
     inv = np.full(len(cross["right"]), -1, np.int64)
     inv[match[ok]] = np.flatnonzero(ok)
@@ -451,8 +479,17 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
 
     def smoothed(c: str) -> np.ndarray:
         # a pixel on a jump stays only where it continues the kept surface (not the rim of a dropped island)
-        return smooth_disparity(remove_outliers(raw[c], attach_px=do.edge_px), wgt[c], do.smooth_radius_px,
+        disp = smooth_disparity(remove_outliers(raw[c], attach_px=do.edge_px), wgt[c], do.smooth_radius_px,
                                 do.edge_px, do.smooth_order)
+        if fms[c].averaged is not None:
+            av = fms[c].averaged[sl]
+            if o.faint_max_noise_mm > 0:
+                # a faint pixel is kept where its neighbourhood's depth noise (before smoothing) is
+                # within bounds: in millimetres, so a coarser camera keeps less of the hair than a finer one
+                disp[_noisy(raw[c], disp, av, f * B, off, o.faint_max_noise_mm)] = np.nan
+            # and only on a surface that also holds pixels decoded alone (see ``attached``)
+            disp[av & ~attached(disp, ~av & np.isfinite(disp), do.edge_px)] = np.nan
+        return disp
 
     disp_l, disp_r = _both(nt, lambda: smoothed("left"), lambda: smoothed("right"))
     clock.lap("dense_smooth")
@@ -508,6 +545,38 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
                        {"left": disp_l, "right": disparity["right"]}, projector, n_single)
 
 
+def _noisy(raw: np.ndarray, smooth: np.ndarray, where: np.ndarray, fb: float, off: float, max_mm: float) -> np.ndarray:
+    """(H, W) bool: pixels of ``where`` whose 9x9 neighbourhood's raw disparity scatters about the
+    smoothed one by more than ``max_mm`` of depth, RMS (``fb`` = focal x baseline, ``off`` the
+    disparity offset of the rectified pair)."""
+    res = raw - smooth
+    fin = np.isfinite(res)
+    r2 = cv2.blur(np.where(fin, res * res, 0.0).astype(np.float32), (9, 9))
+    cnt = cv2.blur(fin.astype(np.float32), (9, 9))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        mm = np.sqrt(r2 / cnt) * fb / (smooth - off) ** 2
+    return where & np.isfinite(smooth) & ~(mm <= max_mm)
+
+
+def _plain(cross: Crossings, averaged: np.ndarray | None) -> np.ndarray:
+    """(N,) bool: the change-overs on pixels whose signals were not averaged (all when none were)."""
+    if averaged is None:
+        return np.ones(len(cross), bool)
+    xi = np.clip(np.rint(cross.x).astype(np.int64), 0, averaged.shape[1] - 1)
+    return ~averaged[cross.rows, xi]
+
+
+def _subset_labels(cross: Crossings, keep: np.ndarray) -> np.ndarray:
+    """Fringe-curve labels linked among the ``keep`` change-overs only; the others get labels of their own."""
+    rows = cross.rows[keep]
+    start = np.zeros(cross.row_start.size, np.int64)
+    np.cumsum(np.bincount(rows, minlength=cross.row_start.size - 1), out=start[1:])
+    sub = link_fringe_curves(cross.x[keep], cross.polarity[keep], start)
+    out = np.arange(len(cross), dtype=np.int64) + (int(sub.max()) + 1 if sub.size else 0)
+    out[keep] = sub
+    return out
+
+
 def warm_up_frame(rig: Rig, channels: int = 1, dtype=np.uint8) -> StereoFrame:
     """A synthetic frame of the rig's size: a textured plane at 700 mm under vertical fringes, seen by
     both cameras (the right view shifted by the plane's disparity).  No face is in it, so the
@@ -541,7 +610,6 @@ def warm_up_single_view() -> None:
     frontal wall under a pinhole projector.  ``warm_up_frame``'s plane fits no pencil (a plane's
     fringe curves are straight lines), so those kernels would otherwise compile on the first frame."""
     from .core.dense import HalfPeriodPhase
-    from .core.fringes import Crossings
 
     model = ProjectorModel(direction=np.array([0.0, 1.0, 0.0]), point=np.array([-120.0, 0.0, 0.0]),
                            e1=np.array([0.0, 0.0, 1.0]), e2=np.array([1.0, 0.0, 0.0]),

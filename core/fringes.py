@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numba
 import numpy as np
 
@@ -56,12 +57,15 @@ class FringeMaps:
     sine : (H, W) float32 in [-1, 1], ``sin(phi)`` (linearised when a projector response is given).
     modulation : (H, W) float32, ``Ia = white - (pos + neg) / 2`` in grey levels.
     white : (H, W) float32, the white image (texture), grey levels.
+    averaged : (H, W) bool where the signals were averaged along the fringes (see
+        :func:`average_faint_fringes`), or None.
     """
 
     diff: np.ndarray
     sine: np.ndarray
     modulation: np.ndarray
     white: np.ndarray
+    averaged: np.ndarray | None = None
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
@@ -94,11 +98,14 @@ def _maps_kernel(p, n, w, g_tab, s_tab, use_lut, diff, sine, mod, white):
 
 
 def fringe_maps(pos: np.ndarray, neg: np.ndarray, white: np.ndarray,
-                sine_lut: tuple[np.ndarray, np.ndarray] | None = None) -> FringeMaps:
+                sine_lut: tuple[np.ndarray, np.ndarray] | None = None, faint_snr: float = 0.0,
+                faint_sigma_px: tuple[float, float] = (2.0, 0.7)) -> FringeMaps:
     """Compute the fringe signals of one view from its three (rectified) images.
 
     pos, neg, white : (H, W) or (H, W, 3) arrays of one dtype, grey levels.
     sine_lut : optional tables from :func:`sine_lut_from_response` (gamma linearisation).
+    faint_snr, faint_sigma_px : where the fringes are faint, average them along the fringes (see
+        :func:`average_faint_fringes`); 0 leaves every pixel alone.
     """
     # single-channel images go to the kernel as they are (it converts each pixel as gray() would);
     # a strided view is copied first: the kernel is several times slower on one
@@ -110,14 +117,180 @@ def fringe_maps(pos: np.ndarray, neg: np.ndarray, white: np.ndarray,
     sine = np.empty(p.shape, np.float32)
     mod = np.empty(p.shape, np.float32)
     wf = np.empty(p.shape, np.float32)
-    if sine_lut is not None:
-        grid = np.linspace(0.0, 1.0, 8193)
-        g_tab, s_tab = grid, np.interp(grid, np.asarray(sine_lut[0], np.float64), np.asarray(sine_lut[1], np.float64))
-    else:
-        g_tab, s_tab = np.zeros(2), np.zeros(2)
-    _maps_kernel(p, n, w, np.asarray(g_tab, np.float32), np.asarray(s_tab, np.float32), sine_lut is not None,
-                 diff, sine, mod, wf)
-    return FringeMaps(diff=diff, sine=sine, modulation=mod, white=wf)
+    tables = _sine_tables(sine_lut)
+    g_tab, s_tab = tables if tables is not None else (np.zeros(2, np.float32), np.zeros(2, np.float32))
+    _maps_kernel(p, n, w, g_tab, s_tab, tables is not None, diff, sine, mod, wf)
+    fm = FringeMaps(diff=diff, sine=sine, modulation=mod, white=wf)
+    if faint_snr > 0:
+        # the maps are this call's own: averaged in place
+        fm = _average_faint(fm, faint_snr, faint_sigma_px, None, tables, in_place=True)
+    return fm
+
+
+def _local_modulation(fm: FringeMaps) -> np.ndarray:
+    # the modulation's 9x9 local mean, at half resolution (it is smooth at that scale)
+    h, w = fm.modulation.shape
+    half = cv2.resize(fm.modulation, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+    return cv2.blur(half, (5, 5))
+
+
+def diff_noise(fm: FringeMaps, faint: tuple[float, float] = (0.01, 0.1), local: np.ndarray | None = None) -> float:
+    """Noise of ``pos - neg`` (grey levels, one sigma, as the row-to-row differences of the view see
+    it: a rectified view's interpolation lowers it), where the fringes are lit but faint (local
+    modulation within ``faint`` times the bright end, the 98th percentile): there the fringes,
+    about vertical on a rectified view, change little from one row to the next, and the noise is
+    what is left.  NaN where too few such pixels are.  ``local`` : ``_local_modulation(fm)``."""
+    local = _local_modulation(fm) if local is None else local
+    lit = local[::4, ::4]
+    lit = lit[lit > 0]
+    if lit.size < 100:
+        return float("nan")
+    top = float(np.percentile(lit, 98))
+    sel = (local > faint[0] * top) & (local < faint[1] * top)
+    if np.count_nonzero(sel) < 500:
+        return float("nan")
+    ys, xs = np.nonzero(sel)
+    step = max(1, ys.size // 20000)  # a median of 20k samples is plenty
+    ys, xs = 2 * ys[::step], 2 * xs[::step]
+    r = fm.diff[ys + 1, xs] - fm.diff[ys, xs]
+    return float(1.4826 * np.median(np.abs(r)) / np.sqrt(2.0))
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _steered_kernel(sig, slant, ys, xs, taps, out):
+    # weighted averages of the two interleaved signals sig[y, x, :] at (ys, xs) along the fringe:
+    # tap t (weight taps[t]) at row y0 + t - r, column x0 + slant (t - r), linear between columns;
+    # slant at half resolution
+    h, w = sig.shape[0], sig.shape[1]
+    r = (taps.size - 1) // 2
+    for i in range(ys.size):
+        y0 = ys[i]
+        x0 = xs[i]
+        s = slant[min(y0 // 2, slant.shape[0] - 1), min(x0 // 2, slant.shape[1] - 1)]
+        a0 = np.float32(0.0)
+        a1 = np.float32(0.0)
+        wt = np.float32(0.0)
+        for t in range(taps.size):
+            y = y0 + t - r
+            xf = np.float32(x0) + s * np.float32(t - r)
+            xi = int(xf) if xf >= 0 else -1  # xf >= 0: the truncation is the floor
+            if y < 0 or y >= h or xi < 0 or xi + 1 >= w:
+                continue
+            f = xf - np.float32(xi)
+            g = taps[t]
+            gf = g * f
+            g0 = g - gf
+            a0 += g0 * sig[y, xi, 0] + gf * sig[y, xi + 1, 0]
+            a1 += g0 * sig[y, xi, 1] + gf * sig[y, xi + 1, 1]
+            wt += g
+        if wt > 0:
+            out[i, 0] = a0 / wt
+            out[i, 1] = a1 / wt
+        else:
+            out[i, 0] = sig[y0, x0, 0]
+            out[i, 1] = sig[y0, x0, 1]
+
+
+def average_faint_fringes(fm: FringeMaps, snr: float = 7.5, sigma_px: tuple[float, float] = (2.0, 0.7),
+                          noise: float | None = None,
+                          sine_lut: tuple[np.ndarray, np.ndarray] | None = None) -> FringeMaps:
+    """Average the fringe signals along the fringes where they are too faint to decode pixel by pixel.
+
+    Where the local modulation (9x9 mean) is under ``snr`` times the ``noise`` of ``pos - neg``
+    (:func:`diff_noise`, measured on ``fm`` unless given; dark hair, grazing light), noise makes
+    false change-overs and a noisy phase.  There ``pos - neg`` and ``Ia`` are replaced by their
+    Gaussian averages, and ``sin(phi)`` computed from them (through ``sine_lut`` when the maps were
+    linearised with it), ``sigma_px`` = (along, across): along the fringe (its slant
+    from the structure tensor), short along the row, so the change-overs stay in place and the
+    fringe keeps its contrast (a plain vertical average washes out a slanted fringe; a longer one
+    bends a curved fringe's change-overs: 3 px doubles the error on a sphere's rim).  Unlit pixels
+    (no modulation over 25x25) are left alone.  Returns the new maps with their ``averaged`` mask
+    (``fm`` itself where nothing is faint).
+    """
+    return _average_faint(fm, snr, sigma_px, noise, _sine_tables(sine_lut), in_place=False)
+
+
+def _sine_tables(sine_lut: tuple[np.ndarray, np.ndarray] | None) -> tuple[np.ndarray, np.ndarray] | None:
+    # the linearisation tables on a uniform grid of g in [0, 1], as the maps kernel takes them
+    if sine_lut is None:
+        return None
+    grid = np.linspace(0.0, 1.0, 8193)
+    s_tab = np.interp(grid, np.asarray(sine_lut[0], np.float64), np.asarray(sine_lut[1], np.float64))
+    return grid.astype(np.float32), s_tab.astype(np.float32)
+
+
+def _average_faint(fm: FringeMaps, snr: float, sigma_px: tuple[float, float], noise: float | None,
+                   tables: tuple[np.ndarray, np.ndarray] | None, in_place: bool) -> FringeMaps:
+    local = _local_modulation(fm)
+    noise = diff_noise(fm, local=local) if noise is None else float(noise)
+    if not (np.isfinite(noise) and noise > 0 and snr > 0):
+        return fm
+    h, w = fm.modulation.shape
+    faint_half = ((local < snr * noise) & (cv2.blur(local, (13, 13)) > 0.15 * noise)).astype(np.uint8)
+    # the box of the faint parts (the subject, not the whole frame; specks, a stray reflection in the
+    # background, would only stretch it), padded by the kernel's reach: 3 sigma down and up to
+    # twice that sideways (slant at most 2)
+    n, _, stats, _ = cv2.connectedComponentsWithStats(faint_half, connectivity=8)
+    big = np.flatnonzero(stats[1:, cv2.CC_STAT_AREA] >= 32) + 1
+    if big.size == 0:
+        return fm
+    hx0, hy0 = stats[big, cv2.CC_STAT_LEFT].min(), stats[big, cv2.CC_STAT_TOP].min()
+    hx1 = (stats[big, cv2.CC_STAT_LEFT] + stats[big, cv2.CC_STAT_WIDTH]).max()
+    hy1 = (stats[big, cv2.CC_STAT_TOP] + stats[big, cv2.CC_STAT_HEIGHT]).max()
+    sy, sx = float(sigma_px[0]), float(sigma_px[1])
+    py, px = int(np.ceil(3 * sy)) + 2, int(np.ceil(6 * sy + 3 * sx)) + 2
+    y0, y1 = max(0, 2 * hy0 - py), min(h, 2 * hy1 + py)
+    x0, x1 = max(0, 2 * hx0 - px), min(w, 2 * hx1 + px)
+    box = (slice(y0, y1), slice(x0, x1))
+    # the faint pixels: each faint half-resolution pixel is four
+    fh = faint_half[hy0:hy1, hx0:hx1]
+    faint = np.zeros((h, w), bool)
+    up = np.repeat(np.repeat(fh.view(bool), 2, axis=0), 2, axis=1)
+    faint[2 * hy0:2 * hy0 + up.shape[0], 2 * hx0:2 * hx0 + up.shape[1]] = up[:h - 2 * hy0, :w - 2 * hx0]
+    qy, qx = np.nonzero(fh)
+    fy = (2 * (qy + hy0) - y0)[:, None] + np.array([0, 0, 1, 1])
+    fx = (2 * (qx + hx0) - x0)[:, None] + np.array([0, 1, 0, 1])
+    inside = (fy + y0 < h) & (fx + x0 < w)
+    fy, fx = fy[inside], fx[inside]
+    d = np.ascontiguousarray(fm.diff[box])
+    # the fringes' slant dx/dy from the structure tensor at half resolution, of the signal averaged
+    # down the rows first (that keeps a straight fringe's direction and takes most of the noise out)
+    dh = cv2.resize(d, (d.shape[1] // 2, d.shape[0] // 2), interpolation=cv2.INTER_AREA)
+    dh = cv2.GaussianBlur(dh, (1, 2 * int(np.ceil(1.5 * sy)) + 1), sigmaX=0, sigmaY=0.5 * sy,
+                          borderType=cv2.BORDER_REFLECT)
+    gx = cv2.Sobel(dh, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(dh, cv2.CV_32F, 0, 1, ksize=3)
+    jxx = cv2.blur(gx * gx, (7, 7))
+    jxy = cv2.blur(gx * gy, (7, 7))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        slant = np.clip(np.where(jxx > 0, -jxy / jxx, 0.0), -2.0, 2.0).astype(np.float32)
+    # the across-fringe part of the average first, along the rows (then the kernel goes along);
+    # the two signals interleaved, so that one tap reads one cache line.  sin(phi) is not averaged:
+    # where noise swamps the fringe it is clipped at +-1, and its average would lose contrast
+    sig = np.empty((y1 - y0, x1 - x0, 2), np.float32)
+    sig[..., 0] = d
+    sig[..., 1] = fm.modulation[box]
+    if sx > 0:
+        sig = cv2.GaussianBlur(sig, (2 * int(np.ceil(2.5 * sx)) + 1, 1), sigmaX=sx, sigmaY=0,
+                               borderType=cv2.BORDER_REFLECT)
+    r = int(np.ceil(2.5 * sy))
+    taps = np.exp(-0.5 * (np.arange(-r, r + 1) / sy) ** 2).astype(np.float32)
+    out = np.empty((fy.size, 2), np.float32)
+    _steered_kernel(sig, slant, fy, fx, taps, out)
+    diff, sine, mod = (fm.diff, fm.sine, fm.modulation) if in_place else (fm.diff.copy(), fm.sine.copy(),
+                                                                          fm.modulation.copy())
+    gy_, gx_ = fy + y0, fx + x0
+    d_b, m_b = out[:, 0], out[:, 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        if tables is None:
+            s_b = d_b / (2 * m_b)
+        else:
+            # the maps kernel's g = (white - pos) / (2 white - pos - neg) is 1/2 - diff / (4 Ia)
+            s_b = np.interp(np.clip(0.5 - d_b / (4 * m_b), 0.0, 1.0), tables[0], tables[1])
+    diff[gy_, gx_] = d_b
+    sine[gy_, gx_] = np.where(m_b > 0, np.clip(s_b, -1.0, 1.0), 0.0)
+    mod[gy_, gx_] = m_b
+    return FringeMaps(diff=diff, sine=sine, modulation=mod, white=fm.white, averaged=faint)
 
 
 @dataclass(frozen=True, eq=False)

@@ -154,6 +154,46 @@ def remove_outliers(disparity: np.ndarray, median_px: float = 1.0, edge_px: floa
     return d
 
 
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _attached_kernel(d, seed, edge_px, out):
+    # flood fill from the seed pixels over 4-neighbours whose disparities differ by at most edge_px
+    h, w = d.shape
+    stack = np.empty(h * w, np.int64)
+    top = 0
+    for y in range(h):
+        for x in range(w):
+            if seed[y, x] and np.isfinite(d[y, x]) and not out[y, x]:
+                out[y, x] = True
+                stack[top] = y * w + x
+                top += 1
+    while top > 0:
+        top -= 1
+        i = stack[top]
+        y, x = i // w, i % w
+        v = d[y, x]
+        for k in range(4):
+            yy = y + (1 if k == 0 else -1 if k == 1 else 0)
+            xx = x + (1 if k == 2 else -1 if k == 3 else 0)
+            if 0 <= yy < h and 0 <= xx < w and not out[yy, xx]:
+                u = d[yy, xx]
+                if np.isfinite(u) and abs(u - v) <= edge_px:
+                    out[yy, xx] = True
+                    stack[top] = yy * w + xx
+                    top += 1
+    return out
+
+
+def attached(disparity: np.ndarray, seed: np.ndarray, edge_px: float = 1.5) -> np.ndarray:
+    """(H, W) bool: the valid pixels of ``disparity`` joined to a ``seed`` pixel by a path of
+    4-neighbours whose disparities step by at most ``edge_px``: the surfaces the seeds are on.
+
+    A region decoded from faint fringes alone can be off by a whole fringe period (nothing in it
+    tells one period from the next); the surface it really continues meets a better-lit one
+    without a jump, a slipped one does not."""
+    d = np.asarray(disparity, np.float64)
+    return _attached_kernel(d, np.asarray(seed, np.bool_), float(edge_px), np.zeros(d.shape, np.bool_))
+
+
 @numba.njit(cache=True, nogil=True, error_model="numpy")  # prange marks independent rows; serial: cheap, compiles 4x faster
 def _lr_kernel(d_a, d_b, sign, tol, ok):
     h, w = d_a.shape
