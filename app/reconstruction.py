@@ -21,7 +21,7 @@ import numpy as np
 from .core.axis import ProjectorAxis, estimate_axis, link_fringe_curves
 from .core.dense import DenseOptions, HalfPeriodPhase, half_period_phase, match_dense, smooth_disparity
 from .core.fringes import Crossings, FringeMaps, find_crossings, fringe_maps, sine_lut_from_response
-from .core.fusion import attached, fuse_maps, left_right_consistent, remove_outliers
+from .core.fusion import attached, fuse_maps, left_right_consistent, remove_outliers, scattered
 from .core.localize import detect_face, finite_box, keep_rows, modulation_mask, region_from
 from .core.matching import MatchOptions, match_crossings
 from .core.projector import (
@@ -286,13 +286,12 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     clock.lap("rectify")
 
     def decoded(cam: str) -> FringeMaps:
+        # averaged pixels decode down to the lower floor; a pixel left alone needs the higher one (the
+        # stages below take one floor, the lower, and such a pixel's modulation is cleared)
         fm = fringe_maps(views[cam]["pos"], views[cam]["neg"], views[cam]["white"], sine_lut, o.faint_snr,
-                         o.faint_sigma_px)
-        if o.faint_snr > 0:
-            # averaged pixels decode down to the lower floor; a pixel left alone needs the higher one
-            # (the stages below take one floor: the lower, and such a pixel's modulation is cleared)
-            low = fm.modulation < o.min_modulation
-            fm.modulation[low if fm.averaged is None else low & ~fm.averaged] = 0.0
+                         o.faint_sigma_px, plain_floor=o.min_modulation)
+        if fm.averaged is None and o.faint_snr > 0:
+            fm.modulation[fm.modulation < o.min_modulation] = 0.0
         return fm
 
     fms = per_view(decoded)
@@ -486,9 +485,9 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
             if o.faint_max_noise_mm > 0:
                 # a faint pixel is kept where its neighbourhood's depth noise (before smoothing) is
                 # within bounds: in millimetres, so a coarser camera keeps less of the hair than a finer one
-                disp[_noisy(raw[c], disp, av, f * B, off, o.faint_max_noise_mm)] = np.nan
+                disp[scattered(raw[c], disp, av, f * B, off, o.faint_max_noise_mm)] = np.nan
             # and only on a surface that also holds pixels decoded alone (see ``attached``)
-            disp[av & ~attached(disp, ~av & np.isfinite(disp), do.edge_px)] = np.nan
+            disp[av & ~attached(disp, av, do.edge_px)] = np.nan
         return disp
 
     disp_l, disp_r = _both(nt, lambda: smoothed("left"), lambda: smoothed("right"))
@@ -543,19 +542,6 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     clock.ms["total"] = sum(clock.ms.values())
     return FrameResult(frame.index, cloud, maps, sparse, axis, clock.ms, warnings, rect,
                        {"left": disp_l, "right": disparity["right"]}, projector, n_single)
-
-
-def _noisy(raw: np.ndarray, smooth: np.ndarray, where: np.ndarray, fb: float, off: float, max_mm: float) -> np.ndarray:
-    """(H, W) bool: pixels of ``where`` whose 9x9 neighbourhood's raw disparity scatters about the
-    smoothed one by more than ``max_mm`` of depth, RMS (``fb`` = focal x baseline, ``off`` the
-    disparity offset of the rectified pair)."""
-    res = raw - smooth
-    fin = np.isfinite(res)
-    r2 = cv2.blur(np.where(fin, res * res, 0.0).astype(np.float32), (9, 9))
-    cnt = cv2.blur(fin.astype(np.float32), (9, 9))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        mm = np.sqrt(r2 / cnt) * fb / (smooth - off) ** 2
-    return where & np.isfinite(smooth) & ~(mm <= max_mm)
 
 
 def _plain(cross: Crossings, averaged: np.ndarray | None) -> np.ndarray:

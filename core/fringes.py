@@ -99,13 +99,15 @@ def _maps_kernel(p, n, w, g_tab, s_tab, use_lut, diff, sine, mod, white):
 
 def fringe_maps(pos: np.ndarray, neg: np.ndarray, white: np.ndarray,
                 sine_lut: tuple[np.ndarray, np.ndarray] | None = None, faint_snr: float = 0.0,
-                faint_sigma_px: tuple[float, float] = (2.0, 0.7)) -> FringeMaps:
+                faint_sigma_px: tuple[float, float] = (2.0, 0.7), plain_floor: float = 0.0) -> FringeMaps:
     """Compute the fringe signals of one view from its three (rectified) images.
 
     pos, neg, white : (H, W) or (H, W, 3) arrays of one dtype, grey levels.
     sine_lut : optional tables from :func:`sine_lut_from_response` (gamma linearisation).
     faint_snr, faint_sigma_px : where the fringes are faint, average them along the fringes (see
         :func:`average_faint_fringes`); 0 leaves every pixel alone.
+    plain_floor : with averaging, a pixel left alone whose ``Ia`` is under this gets ``Ia = 0``: the
+        averaged ones may decode below the floor that pixels decoded alone need.
     """
     # single-channel images go to the kernel as they are (it converts each pixel as gray() would);
     # a strided view is copied first: the kernel is several times slower on one
@@ -123,7 +125,7 @@ def fringe_maps(pos: np.ndarray, neg: np.ndarray, white: np.ndarray,
     fm = FringeMaps(diff=diff, sine=sine, modulation=mod, white=wf)
     if faint_snr > 0:
         # the maps are this call's own: averaged in place
-        fm = _average_faint(fm, faint_snr, faint_sigma_px, None, tables, in_place=True)
+        fm = _average_faint(fm, faint_snr, faint_sigma_px, None, tables, in_place=True, floor=plain_floor)
     return fm
 
 
@@ -157,38 +159,65 @@ def diff_noise(fm: FringeMaps, faint: tuple[float, float] = (0.01, 0.1), local: 
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _steered_kernel(sig, slant, ys, xs, taps, out):
-    # weighted averages of the two interleaved signals sig[y, x, :] at (ys, xs) along the fringe:
-    # tap t (weight taps[t]) at row y0 + t - r, column x0 + slant (t - r), linear between columns;
-    # slant at half resolution
-    h, w = sig.shape[0], sig.shape[1]
+def _steered_kernel(sig, jxx, jxy, faint, hy0, hx0, y0, x0, taps, use_lut, g_tab, s_tab, floor, diff, sine, mod,
+                    averaged):
+    # Every pixel of the full image: averaged[y, x] from the half-resolution ``faint`` (its box at
+    # (hy0, hx0)); a faint one gets the weighted averages of the two interleaved signals sig (diff,
+    # Ia; its box at (y0, x0)) along the fringe, tap t (weight taps[t]) at row y + t - r and column
+    # x + slant (t - r), linear between columns, the slant -jxy / jxx at half resolution (the box's
+    # grid); sin(phi) from them as the maps kernel computes it; a pixel that is not faint and under
+    # ``floor`` of Ia gets Ia = 0 (too faint to decode alone).
+    h, w = diff.shape
+    bh, bw = sig.shape[0], sig.shape[1]
     r = (taps.size - 1) // 2
-    for i in range(ys.size):
-        y0 = ys[i]
-        x0 = xs[i]
-        s = slant[min(y0 // 2, slant.shape[0] - 1), min(x0 // 2, slant.shape[1] - 1)]
-        a0 = np.float32(0.0)
-        a1 = np.float32(0.0)
-        wt = np.float32(0.0)
-        for t in range(taps.size):
-            y = y0 + t - r
-            xf = np.float32(x0) + s * np.float32(t - r)
-            xi = int(xf) if xf >= 0 else -1  # xf >= 0: the truncation is the floor
-            if y < 0 or y >= h or xi < 0 or xi + 1 >= w:
+    nt = g_tab.size
+    for y in range(h):
+        for x in range(w):
+            qy, qx = y // 2 - hy0, x // 2 - hx0
+            f_ = 0 <= qy < faint.shape[0] and 0 <= qx < faint.shape[1] and faint[qy, qx]
+            averaged[y, x] = f_
+            if not f_:
+                if mod[y, x] < floor:
+                    mod[y, x] = 0.0
                 continue
-            f = xf - np.float32(xi)
-            g = taps[t]
-            gf = g * f
-            g0 = g - gf
-            a0 += g0 * sig[y, xi, 0] + gf * sig[y, xi + 1, 0]
-            a1 += g0 * sig[y, xi, 1] + gf * sig[y, xi + 1, 1]
-            wt += g
-        if wt > 0:
-            out[i, 0] = a0 / wt
-            out[i, 1] = a1 / wt
-        else:
-            out[i, 0] = sig[y0, x0, 0]
-            out[i, 1] = sig[y0, x0, 1]
+            by, bx = y - y0, x - x0
+            jy, jx = min(by // 2, jxx.shape[0] - 1), min(bx // 2, jxx.shape[1] - 1)
+            s = np.float32(0.0)
+            if jxx[jy, jx] > 0:
+                s = min(max(-jxy[jy, jx] / jxx[jy, jx], np.float32(-2.0)), np.float32(2.0))
+            a0 = np.float32(0.0)
+            a1 = np.float32(0.0)
+            wt = np.float32(0.0)
+            for t in range(taps.size):
+                yy = by + t - r
+                xf = np.float32(bx) + s * np.float32(t - r)
+                xi = int(xf) if xf >= 0 else -1  # xf >= 0: the truncation is the floor
+                if yy < 0 or yy >= bh or xi < 0 or xi + 1 >= bw:
+                    continue
+                f = xf - np.float32(xi)
+                g = taps[t]
+                gf = g * f
+                g0 = g - gf
+                a0 += g0 * sig[yy, xi, 0] + gf * sig[yy, xi + 1, 0]
+                a1 += g0 * sig[yy, xi, 1] + gf * sig[yy, xi + 1, 1]
+                wt += g
+            if wt <= 0:
+                continue
+            dv = a0 / wt
+            mv = a1 / wt
+            diff[y, x] = dv
+            mod[y, x] = mv
+            if mv <= 0:
+                sine[y, x] = 0.0
+            elif use_lut:
+                # the maps kernel's g = (white - pos) / (2 white - pos - neg) is 1/2 - diff / (4 Ia)
+                gq = min(max((np.float32(0.5) - dv / (np.float32(4.0) * mv)) * np.float32(nt - 1), np.float32(0.0)),
+                         np.float32(nt - 1.001))
+                i = int(gq)
+                fr = gq - np.float32(i)
+                sine[y, x] = min(max(s_tab[i] + fr * (s_tab[i + 1] - s_tab[i]), -1.0), 1.0)
+            else:
+                sine[y, x] = min(max(dv / (np.float32(2.0) * mv), -1.0), 1.0)
 
 
 def average_faint_fringes(fm: FringeMaps, snr: float = 7.5, sigma_px: tuple[float, float] = (2.0, 0.7),
@@ -220,77 +249,52 @@ def _sine_tables(sine_lut: tuple[np.ndarray, np.ndarray] | None) -> tuple[np.nda
 
 
 def _average_faint(fm: FringeMaps, snr: float, sigma_px: tuple[float, float], noise: float | None,
-                   tables: tuple[np.ndarray, np.ndarray] | None, in_place: bool) -> FringeMaps:
+                   tables: tuple[np.ndarray, np.ndarray] | None, in_place: bool, floor: float = 0.0) -> FringeMaps:
+    # floor : pixels left alone under it get Ia = 0 (see fringe_maps)
     local = _local_modulation(fm)
     noise = diff_noise(fm, local=local) if noise is None else float(noise)
     if not (np.isfinite(noise) and noise > 0 and snr > 0):
         return fm
     h, w = fm.modulation.shape
-    faint_half = ((local < snr * noise) & (cv2.blur(local, (13, 13)) > 0.15 * noise)).astype(np.uint8)
-    # the box of the faint parts (the subject, not the whole frame; specks, a stray reflection in the
-    # background, would only stretch it), padded by the kernel's reach: 3 sigma down and up to
-    # twice that sideways (slant at most 2)
-    n, _, stats, _ = cv2.connectedComponentsWithStats(faint_half, connectivity=8)
-    big = np.flatnonzero(stats[1:, cv2.CC_STAT_AREA] >= 32) + 1
-    if big.size == 0:
+    faint_half = (local < snr * noise) & (cv2.blur(local, (13, 13)) > 0.15 * noise)
+    # the box of the faint parts (the subject, not the whole frame: rows and columns with a few faint
+    # pixels, so that a speck in the background does not stretch it), padded by the kernel's reach:
+    # 3 sigma down and up to twice that sideways (slant at most 2)
+    rows = np.flatnonzero(np.count_nonzero(faint_half, axis=1) >= 3)
+    cols = np.flatnonzero(np.count_nonzero(faint_half, axis=0) >= 3)
+    if rows.size == 0 or cols.size == 0:
         return fm
-    hx0, hy0 = stats[big, cv2.CC_STAT_LEFT].min(), stats[big, cv2.CC_STAT_TOP].min()
-    hx1 = (stats[big, cv2.CC_STAT_LEFT] + stats[big, cv2.CC_STAT_WIDTH]).max()
-    hy1 = (stats[big, cv2.CC_STAT_TOP] + stats[big, cv2.CC_STAT_HEIGHT]).max()
+    hy0, hy1, hx0, hx1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
     sy, sx = float(sigma_px[0]), float(sigma_px[1])
     py, px = int(np.ceil(3 * sy)) + 2, int(np.ceil(6 * sy + 3 * sx)) + 2
     y0, y1 = max(0, 2 * hy0 - py), min(h, 2 * hy1 + py)
     x0, x1 = max(0, 2 * hx0 - px), min(w, 2 * hx1 + px)
     box = (slice(y0, y1), slice(x0, x1))
-    # the faint pixels: each faint half-resolution pixel is four
-    fh = faint_half[hy0:hy1, hx0:hx1]
-    faint = np.zeros((h, w), bool)
-    up = np.repeat(np.repeat(fh.view(bool), 2, axis=0), 2, axis=1)
-    faint[2 * hy0:2 * hy0 + up.shape[0], 2 * hx0:2 * hx0 + up.shape[1]] = up[:h - 2 * hy0, :w - 2 * hx0]
-    qy, qx = np.nonzero(fh)
-    fy = (2 * (qy + hy0) - y0)[:, None] + np.array([0, 0, 1, 1])
-    fx = (2 * (qx + hx0) - x0)[:, None] + np.array([0, 1, 0, 1])
-    inside = (fy + y0 < h) & (fx + x0 < w)
-    fy, fx = fy[inside], fx[inside]
-    d = np.ascontiguousarray(fm.diff[box])
+    # the across-fringe part of the average first, along the rows (then the kernel goes along); the
+    # two signals interleaved, so that one tap reads one cache line.  sin(phi) is not averaged: where
+    # noise swamps the fringe it is clipped at +-1, and its average would lose contrast
+    sig = cv2.merge([fm.diff[box], fm.modulation[box]])
+    if sx > 0:
+        sig = cv2.GaussianBlur(sig, (2 * int(np.ceil(2.5 * sx)) + 1, 1), sigmaX=sx, sigmaY=0,
+                               borderType=cv2.BORDER_REFLECT)
     # the fringes' slant dx/dy from the structure tensor at half resolution, of the signal averaged
     # down the rows first (that keeps a straight fringe's direction and takes most of the noise out)
-    dh = cv2.resize(d, (d.shape[1] // 2, d.shape[0] // 2), interpolation=cv2.INTER_AREA)
+    dh = cv2.resize(fm.diff[box], ((x1 - x0) // 2, (y1 - y0) // 2), interpolation=cv2.INTER_AREA)
     dh = cv2.GaussianBlur(dh, (1, 2 * int(np.ceil(1.5 * sy)) + 1), sigmaX=0, sigmaY=0.5 * sy,
                           borderType=cv2.BORDER_REFLECT)
     gx = cv2.Sobel(dh, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(dh, cv2.CV_32F, 0, 1, ksize=3)
     jxx = cv2.blur(gx * gx, (7, 7))
     jxy = cv2.blur(gx * gy, (7, 7))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        slant = np.clip(np.where(jxx > 0, -jxy / jxx, 0.0), -2.0, 2.0).astype(np.float32)
-    # the across-fringe part of the average first, along the rows (then the kernel goes along);
-    # the two signals interleaved, so that one tap reads one cache line.  sin(phi) is not averaged:
-    # where noise swamps the fringe it is clipped at +-1, and its average would lose contrast
-    sig = np.empty((y1 - y0, x1 - x0, 2), np.float32)
-    sig[..., 0] = d
-    sig[..., 1] = fm.modulation[box]
-    if sx > 0:
-        sig = cv2.GaussianBlur(sig, (2 * int(np.ceil(2.5 * sx)) + 1, 1), sigmaX=sx, sigmaY=0,
-                               borderType=cv2.BORDER_REFLECT)
     r = int(np.ceil(2.5 * sy))
     taps = np.exp(-0.5 * (np.arange(-r, r + 1) / sy) ** 2).astype(np.float32)
-    out = np.empty((fy.size, 2), np.float32)
-    _steered_kernel(sig, slant, fy, fx, taps, out)
     diff, sine, mod = (fm.diff, fm.sine, fm.modulation) if in_place else (fm.diff.copy(), fm.sine.copy(),
                                                                           fm.modulation.copy())
-    gy_, gx_ = fy + y0, fx + x0
-    d_b, m_b = out[:, 0], out[:, 1]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        if tables is None:
-            s_b = d_b / (2 * m_b)
-        else:
-            # the maps kernel's g = (white - pos) / (2 white - pos - neg) is 1/2 - diff / (4 Ia)
-            s_b = np.interp(np.clip(0.5 - d_b / (4 * m_b), 0.0, 1.0), tables[0], tables[1])
-    diff[gy_, gx_] = d_b
-    sine[gy_, gx_] = np.where(m_b > 0, np.clip(s_b, -1.0, 1.0), 0.0)
-    mod[gy_, gx_] = m_b
-    return FringeMaps(diff=diff, sine=sine, modulation=mod, white=fm.white, averaged=faint)
+    g_tab, s_tab = tables if tables is not None else (np.zeros(2, np.float32), np.zeros(2, np.float32))
+    averaged = np.empty((h, w), np.bool_)
+    _steered_kernel(sig, jxx, jxy, np.ascontiguousarray(faint_half[hy0:hy1, hx0:hx1]), hy0, hx0, y0, x0, taps,
+                    tables is not None, g_tab, s_tab, np.float32(floor), diff, sine, mod, averaged)
+    return FringeMaps(diff=diff, sine=sine, modulation=mod, white=fm.white, averaged=averaged)
 
 
 @dataclass(frozen=True, eq=False)

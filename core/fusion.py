@@ -154,44 +154,69 @@ def remove_outliers(disparity: np.ndarray, median_px: float = 1.0, edge_px: floa
     return d
 
 
-@numba.njit(cache=True, nogil=True, error_model="numpy")
-def _attached_kernel(d, seed, edge_px, out):
-    # flood fill from the seed pixels over 4-neighbours whose disparities differ by at most edge_px
-    h, w = d.shape
-    stack = np.empty(h * w, np.int64)
-    top = 0
-    for y in range(h):
-        for x in range(w):
-            if seed[y, x] and np.isfinite(d[y, x]) and not out[y, x]:
-                out[y, x] = True
-                stack[top] = y * w + x
-                top += 1
-    while top > 0:
-        top -= 1
-        i = stack[top]
-        y, x = i // w, i % w
-        v = d[y, x]
-        for k in range(4):
-            yy = y + (1 if k == 0 else -1 if k == 1 else 0)
-            xx = x + (1 if k == 2 else -1 if k == 3 else 0)
-            if 0 <= yy < h and 0 <= xx < w and not out[yy, xx]:
-                u = d[yy, xx]
-                if np.isfinite(u) and abs(u - v) <= edge_px:
-                    out[yy, xx] = True
-                    stack[top] = yy * w + xx
-                    top += 1
-    return out
+def _faint_box(faint: np.ndarray, pad: int) -> tuple[slice, slice] | None:
+    rows, cols = np.flatnonzero(faint.any(axis=1)), np.flatnonzero(faint.any(axis=0))
+    if rows.size == 0:
+        return None
+    h, w = faint.shape
+    return (slice(max(0, rows[0] - pad), min(h, rows[-1] + pad + 1)),
+            slice(max(0, cols[0] - pad), min(w, cols[-1] + pad + 1)))
 
 
-def attached(disparity: np.ndarray, seed: np.ndarray, edge_px: float = 1.5) -> np.ndarray:
-    """(H, W) bool: the valid pixels of ``disparity`` joined to a ``seed`` pixel by a path of
-    4-neighbours whose disparities step by at most ``edge_px``: the surfaces the seeds are on.
+def attached(disparity: np.ndarray, faint: np.ndarray, edge_px: float = 1.5) -> np.ndarray:
+    """(H, W) bool: the valid ``faint`` pixels of ``disparity`` joined to a valid pixel that is not
+    faint by a path of 4-neighbours, none of them at a disparity step over ``edge_px``: those on a
+    surface that is also decoded plainly somewhere.
 
     A region decoded from faint fringes alone can be off by a whole fringe period (nothing in it
     tells one period from the next); the surface it really continues meets a better-lit one
     without a jump, a slipped one does not."""
-    d = np.asarray(disparity, np.float64)
-    return _attached_kernel(d, np.asarray(seed, np.bool_), float(edge_px), np.zeros(d.shape, np.bool_))
+    d = np.asarray(disparity)
+    out = np.zeros(d.shape, bool)
+    box = _faint_box(np.asarray(faint, bool) & np.isfinite(d), 2)
+    if box is None:
+        return out
+    db, fb = d[box], np.asarray(faint, bool)[box]
+    valid = np.isfinite(db)
+    # a pixel next to a step (or an invalid pixel) joins nothing: the steps cut the surfaces apart
+    smooth = valid.copy()
+    with np.errstate(invalid="ignore"):
+        for step in (np.abs(np.diff(db, axis=0)) <= edge_px, np.abs(np.diff(db, axis=1)) <= edge_px):
+            ax = 0 if step.shape[0] == db.shape[0] - 1 else 1
+            lo = [slice(None)] * 2
+            hi = [slice(None)] * 2
+            lo[ax], hi[ax] = slice(0, -1), slice(1, None)
+            smooth[tuple(lo)] &= step | ~valid[tuple(hi)]
+            smooth[tuple(hi)] &= step | ~valid[tuple(lo)]
+    n, lab = cv2.connectedComponents(smooth.astype(np.uint8), connectivity=4)
+    plain = np.zeros(n, bool)
+    plain[lab[smooth & ~fb]] = True
+    plain[0] = False
+    out[box] = fb & plain[lab]
+    return out
+
+
+def scattered(raw: np.ndarray, smooth: np.ndarray, faint: np.ndarray, fb: float, off: float, max_mm: float,
+              radius: int = 4) -> np.ndarray:
+    """(H, W) bool: the valid ``faint`` pixels of ``smooth`` whose neighbourhood's ``raw`` disparity
+    scatters about it by more than ``max_mm`` of depth, RMS over (2 radius + 1)^2 pixels (``fb`` =
+    focal x baseline, ``off`` the disparity offset of the rectified pair: depth = fb / (d - off))."""
+    s_ = np.asarray(smooth)
+    out = np.zeros(s_.shape, bool)
+    sel = np.asarray(faint, bool) & np.isfinite(s_)
+    box = _faint_box(sel, radius)
+    if box is None:
+        return out
+    e = (np.asarray(raw)[box] - s_[box]).astype(np.float32)
+    fin = np.isfinite(e)
+    e[~fin] = 0.0
+    k = (2 * radius + 1, 2 * radius + 1)
+    r2 = cv2.blur(e * e, k, borderType=cv2.BORDER_CONSTANT)
+    cnt = cv2.blur(fin.astype(np.float32), k, borderType=cv2.BORDER_CONSTANT)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        mm = np.sqrt(r2 / cnt) * np.float32(fb) / (s_[box] - off) ** 2
+    out[box] = sel[box] & ~(mm <= max_mm)
+    return out
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")  # prange marks independent rows; serial: cheap, compiles 4x faster

@@ -143,9 +143,23 @@ def test_attached_keeps_the_surfaces_the_seeds_are_on():
     d[:, 40:60] = 20.4 + 0.01 * x[:, 40:60]      # its faint continuation: no jump
     d[:, 60:] = 32.6 + 0.01 * x[:, 60:]          # a block slipped by a period: a 12 px jump
     d[25:35, 20:22] = np.nan
-    seed = np.zeros(d.shape, bool)
-    seed[:, :40] = True
-    keep = attached(d, seed, 1.5)
-    assert keep[:, :60][np.isfinite(d[:, :60])].all()
-    assert not keep[:, 60:].any()
+    faint = np.zeros(d.shape, bool)
+    faint[:, 40:] = True
+    keep = attached(d, faint, 1.5)
+    assert keep[:, 40:59][np.isfinite(d[:, 40:59])].all()  # (the pixel at the step itself joins nothing)
+    assert not keep[:, 60:].any() and not keep[:, :40].any()
     assert not keep[np.isnan(d)].any()
+
+
+def test_scattered_measures_depth_noise_in_millimetres():
+    from fringescan.core.fusion import scattered
+
+    rng = np.random.default_rng(5)
+    smooth = np.full((40, 60), 30.0)
+    raw = smooth + rng.normal(0, 0.1, smooth.shape)   # 0.1 px of disparity noise
+    raw[:, 30:] = smooth[:, 30:] + rng.normal(0, 0.4, (40, 30))
+    faint = np.ones(smooth.shape, bool)
+    # depth = fb / d: at d = 30 px and fb = 30000 px mm one pixel is 33 mm; 0.1 px is 3.3 mm
+    out = scattered(raw, smooth, faint, 30000.0, 0.0, 6.0)
+    assert not out[:, :25].any() and out[:, 35:].all()
+    assert not scattered(raw, smooth, ~faint, 30000.0, 0.0, 6.0).any()
