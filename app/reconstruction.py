@@ -397,69 +397,80 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     sparse = sparse_all[ok].astype(np.float32)
     clock.lap("triangulate")
 
-    # --- projector axis from the fringe curves, on the row matcher's matches: the ones grown later
-    # (rims, steep sides) are right as a rule, but a slip among them tilts a fringe plane
-    labels = link_fringe_curves(cross["left"].x, cross["left"].polarity, cross["left"].row_start)
-    # change-overs decoded from averaged signals serve the dense map, not the fits: a slip among them
-    # tilts a plane, and their curves, linked through the hair, join fringes the plain ones keep apart
-    plain = {c: _plain(cross[c], fms[c].averaged) for c in ("left", "right")}
-    fit_ok = (row_match >= 0) & plain["left"] & plain["right"][np.maximum(match, 0)]
-    axis_labels = labels if plain["left"].all() else _subset_labels(cross["left"], plain["left"])
-    axis_pts = np.where(fit_ok[:, None], sparse_all, np.nan)
-    axis = estimate_axis(axis_pts, axis_labels, min_extent_mm=max(5.0, 0.02 * float(np.ptp(sparse[:, 1]))))
-    if axis is None:
-        warnings.append(f"frame {frame.index}: projector axis not estimated (too few fringe planes)")
-    clock.lap("axis")
-    # --- the projector's fringe planes, and every change-over's fringe order (counted along the rows
-    # from the matched ones, so those only one camera sees have one too)
-    orders = {}
-    sparse_rect = rect.to_rect(sparse_all)
-    if projector is not None:
-        # the earlier frame's pencil, refined on this frame's points (the subject's depths here)
-        projector = refit_projector_model(projector, sparse_rect[ok])
-    if projector is None and axis is not None and o.dense:
-        projector = fit_projector_model(rect.R1 @ axis.direction, rect.R1 @ axis.point,
-                                        np.where(fit_ok[:, None], sparse_rect, np.nan), cross["left"])
-    if projector is not None:
-        # whether the next frames may match against it
-        projector = dataclasses.replace(projector, separation=slip_separation(projector, cross["left"], cross["right"],
-                                                                              match, views_geo["left"]))
-    if projector is not None and o.single_view and o.dense:
-        pts_r = np.full((len(cross["right"]), 3), np.nan)
-        pts_r[match[ok]] = sparse_rect[ok]
-        pts = {"left": sparse_rect, "right": pts_r}
+    # --- the dense matching needs only the phases and the matches: with two threads it runs on the
+    # pool while the projector's axis and pencil are fitted here
+    ph, dense_future = None, None
+    if o.dense:
+        ph = ph_early.result() if ph_early is not None else per_view(phase_of)
+        clock.lap("dense_phase")
+        inv = np.full(len(cross["right"]), -1, np.int64)
+        inv[match[ok]] = np.flatnonzero(ok)
 
-        def orders_of(c: str) -> np.ndarray:
-            # the right view's fringe curves are linked on its own thread
-            lab = labels if c == "left" else link_fringe_curves(cross[c].x, cross[c].polarity, cross[c].row_start)
-            return crossing_orders(projector, pts[c], cross[c], fms[c].modulation, views_geo[c], lab)
+        def dense_match(a: str, b: str, match_ab: np.ndarray):
+            return match_dense(ph[a], cross[a], cross[b], ph[b], match_ab, with_box=True)
 
-        orders = per_view(orders_of)
-    clock.lap("projector")
-    if not o.dense:
-        cols = np.full((len(sparse), 3), 255, np.uint8)
-        clock.ms["total"] = sum(clock.ms.values())
-        return FrameResult(frame.index, PointCloud(sparse, cols, np.full(len(sparse), 2, np.uint8)), {}, sparse,
-                           axis, clock.ms, warnings, rect)
+        def dense_both():
+            return dense_match("left", "right", match), dense_match("right", "left", inv)
 
-    # --- dense: intra-fringe phase, matched both ways, smoothed, triangulated
-    if ph_early is not None:
-        ph = ph_early.result()
-    else:
-        ph = per_view(phase_of)
-    clock.lap("dense_phase")
-    single = {}
-    if orders:
-        single = per_view(lambda c: projector_disparity(projector, ph[c], orders[c], fms[c].modulation,
-                                                        floor, views_geo[c], o.depth_range_mm))
-        clock.lap("single_view")
-    inv = np.full(len(cross["right"]), -1, np.int64)
-    inv[match[ok]] = np.flatnonzero(ok)
-    def dense_match(a: str, b: str, match_ab: np.ndarray):
-        return match_dense(ph[a], cross[a], cross[b], ph[b], match_ab, with_box=True)
+        if nt >= 2:
+            dense_future = _pool().submit(dense_both)
+    try:
+        # --- projector axis from the fringe curves, on the row matcher's matches: the ones grown later
+        # (rims, steep sides) are right as a rule, but a slip among them tilts a fringe plane
+        labels = link_fringe_curves(cross["left"].x, cross["left"].polarity, cross["left"].row_start)
+        # change-overs decoded from averaged signals serve the dense map, not the fits: a slip among them
+        # tilts a plane, and their curves, linked through the hair, join fringes the plain ones keep apart
+        plain = {c: _plain(cross[c], fms[c].averaged) for c in ("left", "right")}
+        fit_ok = (row_match >= 0) & plain["left"] & plain["right"][np.maximum(match, 0)]
+        axis_labels = labels if plain["left"].all() else _subset_labels(cross["left"], plain["left"])
+        axis_pts = np.where(fit_ok[:, None], sparse_all, np.nan)
+        axis = estimate_axis(axis_pts, axis_labels, min_extent_mm=max(5.0, 0.02 * float(np.ptp(sparse[:, 1]))))
+        if axis is None:
+            warnings.append(f"frame {frame.index}: projector axis not estimated (too few fringe planes)")
+        clock.lap("axis")
+        # --- the projector's fringe planes, and every change-over's fringe order (counted along the rows
+        # from the matched ones, so those only one camera sees have one too)
+        orders = {}
+        sparse_rect = rect.to_rect(sparse_all)
+        if projector is not None:
+            # the earlier frame's pencil, refined on this frame's points (the subject's depths here)
+            projector = refit_projector_model(projector, sparse_rect[ok])
+        if projector is None and axis is not None and o.dense:
+            projector = fit_projector_model(rect.R1 @ axis.direction, rect.R1 @ axis.point,
+                                            np.where(fit_ok[:, None], sparse_rect, np.nan), cross["left"])
+        if projector is not None:
+            # whether the next frames may match against it
+            projector = dataclasses.replace(projector, separation=slip_separation(projector, cross["left"], cross["right"],
+                                                                                  match, views_geo["left"]))
+        if projector is not None and o.single_view and o.dense:
+            pts_r = np.full((len(cross["right"]), 3), np.nan)
+            pts_r[match[ok]] = sparse_rect[ok]
+            pts = {"left": sparse_rect, "right": pts_r}
 
-    (xr_of_l, w_l, box_l), (xl_of_r, w_r, box_r) = _both(nt, lambda: dense_match("left", "right", match),
-                                                         lambda: dense_match("right", "left", inv))
+            def orders_of(c: str) -> np.ndarray:
+                # the right view's fringe curves are linked on its own thread
+                lab = labels if c == "left" else link_fringe_curves(cross[c].x, cross[c].polarity, cross[c].row_start)
+                return crossing_orders(projector, pts[c], cross[c], fms[c].modulation, views_geo[c], lab)
+
+            orders = per_view(orders_of)
+        clock.lap("projector")
+        if not o.dense:
+            cols = np.full((len(sparse), 3), 255, np.uint8)
+            clock.ms["total"] = sum(clock.ms.values())
+            return FrameResult(frame.index, PointCloud(sparse, cols, np.full(len(sparse), 2, np.uint8)), {}, sparse,
+                               axis, clock.ms, warnings, rect)
+        # --- dense: the camera-projector depth of each view, the phases matched both ways, smoothed,
+        # triangulated
+        single = {}
+        if orders:
+            single = per_view(lambda c: projector_disparity(projector, ph[c], orders[c], fms[c].modulation,
+                                                            floor, views_geo[c], o.depth_range_mm))
+            clock.lap("single_view")
+    except BaseException:
+        if dense_future is not None:
+            wait([dense_future])  # never leave the pool's work running behind an error
+        raise
+    (xr_of_l, w_l, box_l), (xl_of_r, w_r, box_r) = dense_future.result() if dense_future is not None else dense_both()
     clock.lap("dense_match")
     # the dense maps only live inside the matched rows and columns: work on that crop
     boxes = [box_l, box_r] + [finite_box(single[c]) for c in single]
