@@ -576,8 +576,8 @@ def _subset_labels(cross: Crossings, keep: np.ndarray) -> np.ndarray:
 
 def warm_up_frame(rig: Rig, channels: int = 1, dtype=np.uint8) -> StereoFrame:
     """A synthetic frame of the rig's size: a textured plane at 700 mm under vertical fringes, seen by
-    both cameras (the right view shifted by the plane's disparity).  No face is in it, so the
-    modulation fallback runs, and it has matches for every later stage."""
+    both cameras (the right view shifted by the plane's disparity), with a dark strip.  No face is in
+    it, so the modulation fallback runs, and it has matches for every later stage."""
     from .core.records import Triplet
 
     rng = np.random.default_rng(0)
@@ -592,6 +592,8 @@ def warm_up_frame(rig: Rig, channels: int = 1, dtype=np.uint8) -> StereoFrame:
         y = np.arange(h, dtype=np.float64)[:, None]
         # smooth texture that moves with the fringes (the same surface in both views)
         tex = 0.75 + 0.2 * np.sin(x / 37.0 + 0.3 * np.sin(y / 53.0)) * np.cos(y / 29.0 + x / 91.0)
+        # and a dark strip, as hair is: its fringes are averaged (that kernel compiles here too)
+        tex = np.where((x >= 0.1 * w) & (x < 0.25 * w), 0.02 * tex, tex)
         s = np.sin(2.0 * np.pi * x / 12.0) * np.ones((h, 1))
         imgs = [np.clip(top * tex * (0.5 + 0.4 * v) + rng.normal(0, 0.004 * top, (h, w)), 0, top).astype(dtype)
                 for v in (s, -s, np.ones_like(s))]

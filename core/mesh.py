@@ -58,3 +58,31 @@ def grid_mesh(xyz: np.ndarray, valid: np.ndarray, colors: np.ndarray | None = No
     f2 = np.stack([b[t2], c[t2], d[t2]], 1)
     faces = np.concatenate([f1, f2]).astype(np.int32)
     return GridMesh(verts, faces, cols, uv)
+
+
+def stereo_mesh(left_xyz: np.ndarray, left_valid: np.ndarray, left_texture: np.ndarray,
+                right_xyz: np.ndarray | None = None, right_only: np.ndarray | None = None,
+                right_texture: np.ndarray | None = None, max_edge_factor: float = 4.0) -> tuple[GridMesh, np.ndarray]:
+    """The left map's grid mesh, plus the surface only the right camera saw, from the right map.
+
+    left_xyz, left_valid, left_texture : the left camera's (H, W, 3) points, (H, W) validity and
+    (H, W, 3) uint8 texture; right_xyz, right_texture : the right camera's, on a grid of the same size.
+    right_only : (H, W) bool, the right map's pixels no left pixel holds: meshed grown by one pixel
+    into the right map's points, so that the two parts meet without a gap.
+    Returns the mesh and its texture, the two images side by side (the left one's uv in the left half).
+    """
+    mesh = grid_mesh(left_xyz, left_valid, left_texture, max_edge_factor)
+    if right_xyz is None or right_only is None or right_texture is None or not np.any(right_only):
+        return mesh, np.asarray(left_texture)
+    if right_xyz.shape != left_xyz.shape or right_only.shape != left_valid.shape:
+        raise ValueError(f"the right map {right_xyz.shape} must match the left one {left_xyz.shape}")
+    import cv2
+
+    grown = cv2.dilate(right_only.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    right = grid_mesh(right_xyz, grown & np.all(np.isfinite(right_xyz), axis=2), right_texture, max_edge_factor)
+    uv_l = mesh.uv * np.array([0.5, 1.0], np.float32)
+    uv_r = right.uv * np.array([0.5, 1.0], np.float32) + np.array([0.5, 0.0], np.float32)
+    merged = GridMesh(np.concatenate([mesh.vertices, right.vertices]),
+                      np.concatenate([mesh.faces, right.faces + len(mesh.vertices)]).astype(np.int32),
+                      np.concatenate([mesh.colors, right.colors]), np.concatenate([uv_l, uv_r]))
+    return merged, np.concatenate([np.asarray(left_texture), np.asarray(right_texture)], axis=1)

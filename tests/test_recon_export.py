@@ -108,3 +108,29 @@ def test_reconstruct_command(tmp_path, capsys, caplog):
     assert main(["reconstruct", str(tmp_path / "nope"), "--out", str(out)]) == 2
     assert main(["reconstruct", str(sess), "--out", str(out), "--temporal", "0"]) == 2
     assert "--temporal must be >= 1" in capsys.readouterr().err
+
+
+def test_stereo_mesh_adds_what_only_the_right_camera_saw():
+    from fringescan.core.mesh import stereo_mesh
+
+    h, w = 20, 30
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    xyz = np.stack([xx, yy, 600 + 0.1 * xx], -1)
+    left_valid = xx < 20                      # the left map misses the right third
+    right_only = xx >= 20                     # which the right camera saw
+    tl = np.full((h, w, 3), 50, np.uint8)
+    tr = np.full((h, w, 3), 150, np.uint8)
+    alone = grid_mesh(xyz, left_valid, tl)
+    mesh, tex = stereo_mesh(xyz, left_valid, tl, xyz, right_only, tr)
+    assert tex.shape == (h, 2 * w, 3)
+    # the right part is there, grown by a pixel so that the two parts meet (no gap at x = 19..20)
+    assert len(mesh.faces) > len(alone.faces) + 2 * (h - 1) * (w - 21)
+    verts_x = mesh.vertices[len(alone.vertices):, 0]
+    assert verts_x.min() == 19 and verts_x.max() == w - 1
+    # left vertices sample the left half of the texture, right ones the right half
+    assert np.all(mesh.uv[:len(alone.vertices), 0] < 0.5) and np.all(mesh.uv[len(alone.vertices):, 0] > 0.5)
+    px = np.clip((mesh.uv[:, 0] * 2 * w).astype(int), 0, 2 * w - 1)
+    assert np.all(tex[0, px[:len(alone.vertices)], 0] == 50) and np.all(tex[0, px[len(alone.vertices):], 0] == 150)
+    # with nothing right-only it is the left mesh
+    same, t2 = stereo_mesh(xyz, left_valid, tl, xyz, np.zeros((h, w), bool), tr)
+    assert len(same.faces) == len(alone.faces) and t2.shape == tl.shape

@@ -167,3 +167,5 @@ def test_warm_up_frame_runs_every_stage(size, channels):
     res = reconstruct_frame(ar.rig, frame)
     assert not res.warnings and res.axis is not None
     assert len(res.cloud) > 0.3 * size[0] * size[1]
+    from fringescan.core.fringes import fringe_maps
+    assert fringe_maps(frame.left.pos, frame.left.neg, frame.left.white, faint_snr=7.5).averaged.any()

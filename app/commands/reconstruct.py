@@ -33,7 +33,9 @@ def run(args: argparse.Namespace) -> int:
     import logging
     from pathlib import Path
 
-    from fringescan.core.mesh import grid_mesh
+    import numpy as np
+    from fringescan.core.mesh import stereo_mesh
+    from fringescan.core.projector import right_only_pixels
     from fringescan.export import write_mesh_ply, write_obj, write_ply
     from fringescan.reconstruction import ReconstructionOptions, ScanReconstructor
     from fringescan.core.records import PointCloud
@@ -87,10 +89,16 @@ def run(args: argparse.Namespace) -> int:
         # with --temporal the mesh is the fused model (its finer grid), else the spatial one
         maps = fuser.last.maps if fuser is not None and fuser.last.fused else result.maps
         if args.mesh and "left" in maps:
-            m = maps["left"]
-            mesh = grid_mesh(m.xyz, m.valid, m.texture)
+            m, r = maps["left"], maps.get("right")
+            only = None
+            if r is not None and maps is result.maps and "right" in result.disparity:
+                # what the right camera alone saw (in the cloud as source 1) is meshed from its map
+                only = np.zeros(r.valid.shape, bool)
+                only.flat[right_only_pixels(r.valid, result.disparity["right"], m.valid)] = True
+            mesh, texture = stereo_mesh(m.xyz, m.valid, m.texture, r.xyz if only is not None else None, only,
+                                        r.texture if only is not None else None)
             write_mesh_ply(out / f"mesh_{index:06d}.ply", mesh)
-            write_obj(out / f"mesh_{index:06d}.obj", mesh, m.texture)
+            write_obj(out / f"mesh_{index:06d}.obj", mesh, texture)
     if failed:
         log.warning("frames with no reconstruction (empty clouds written): %s",
                     ", ".join(f"{i:06d}" for i in failed))
