@@ -191,6 +191,17 @@ def _both(threads: int, left: Callable[[], _T], right: Callable[[], _U]) -> tupl
     return a, fut.result()
 
 
+def _map_rows(fn: Callable[[int, int], _T], ranges) -> list[_T]:
+    """``[fn(lo, hi) for lo, hi in ranges]`` (core.matching's ``MapRows``): the first range on this
+    thread, the others on the pool (the kernels release the GIL).  Call it from outside the pool."""
+    futs = [_pool().submit(fn, lo, hi) for lo, hi in ranges[1:]]
+    try:
+        first = fn(*ranges[0])
+    finally:
+        wait(futs)  # never leave a range running behind an error
+    return [first] + [f.result() for f in futs]
+
+
 class _Clock:
     def __init__(self) -> None:
         self.t = time.perf_counter()
@@ -375,15 +386,15 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
 
     ph_early = None
     if match is None:
-        # the search runs on this thread alone: the intra-fringe phases (they need no match) meanwhile
-        # on the pool's
+        # the search shares its rows with the pool (one range here, one there); the intra-fringe phases
+        # (they need no match) meanwhile on the pool's other thread
         if nt >= 2 and o.dense:
             ph_early = _pool().submit(lambda: {c: phase_of(c) for c in ("left", "right")})
         try:
             match, row_match = match_crossings(cross["left"], cross["right"], fms["left"].white, fms["right"].white,
                                                mo, coarse_rows=o.coarse_rows,
                                                masks=(regions["left"].mask, regions["right"].mask),
-                                               with_row_matches=True)
+                                               with_row_matches=True, map_rows=_map_rows if nt >= 2 else None)
         finally:
             if ph_early is not None:
                 wait([ph_early])  # never leave the pool's work running behind an error

@@ -8,6 +8,7 @@ left unmatched (occluded, out of view, or a false crossing) costs a fixed occlus
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numba
@@ -24,6 +25,25 @@ _OFFSETS_Y = np.array([-5.0, 0.0, 5.0], np.float32)
 # with the span, so once the alignment is known a short span keeps more true matches
 _NEAR_X = np.array([-1.0, -0.5, 0.0, 0.5, 1.0], np.float32)
 _NEAR_Y = np.array([-2.0, 0.0, 2.0], np.float32)
+
+# ``map_rows(fn, ranges) -> [fn(lo, hi) for (lo, hi) in ranges]``, the results in order: a caller may
+# run the calls on its own threads (the kernels release the GIL); core runs them here in turn
+MapRows = Callable[[Callable, Sequence[tuple[int, int]]], list]
+
+
+def _in_turn(fn: Callable, ranges: Sequence[tuple[int, int]]) -> list:
+    return [fn(lo, hi) for lo, hi in ranges]
+
+
+def _split(weights: np.ndarray, parts: int) -> list[tuple[int, int]]:
+    """``parts`` contiguous (lo, hi) ranges of ``weights``' indices holding about equal sums."""
+    n = len(weights)
+    if parts < 2 or n < 2:
+        return [(0, n)]
+    cum = np.cumsum(np.asarray(weights, np.float64))
+    cuts = np.searchsorted(cum, cum[-1] * np.arange(1, parts) / parts)
+    bounds = np.r_[0, np.clip(cuts, 0, n), n]
+    return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
 
 
 @dataclass(frozen=True)
@@ -73,6 +93,12 @@ class MatchOptions:
             raise ValueError(f"MatchOptions.disparity_range_px must be (min, max) with min < max, got {(lo, hi)}")
 
 
+def _row_parts(c: Crossings, map_rows: MapRows | None) -> list[tuple[int, int]]:
+    """Row ranges of about equal crossings for ``map_rows`` (all rows in one without it)."""
+    h = c.row_start.size - 1
+    return _split(np.diff(c.row_start) + 1, 2) if map_rows is not None else [(0, h)]
+
+
 def log_side_gaps(c: Crossings) -> tuple[np.ndarray, np.ndarray]:
     """:func:`side_gaps` as logarithms (what the width cost compares), NaN where there is no neighbour."""
     out = []
@@ -96,17 +122,19 @@ def side_gaps(c: Crossings) -> tuple[np.ndarray, np.ndarray]:
     return gl, gr
 
 
-def local_widths(c: Crossings, radius: int = 3) -> np.ndarray:
+def local_widths(c: Crossings, radius: int = 3, map_rows: MapRows | None = None) -> np.ndarray:
     """(N,) float32: local half-period, the median gap between crossings within ``radius`` places
-    on the row, px.  A median, because a missed, occluded or false crossing spoils one or two gaps."""
+    on the row, px.  A median, because a missed, occluded or false crossing spoils one or two gaps.
+    map_rows : optional runner of row ranges (see ``MapRows``)."""
     out = np.zeros(len(c), np.float32)
-    return _widths_kernel(c.x, c.row_start, radius, out)
+    (map_rows or _in_turn)(lambda y0, y1: _widths_kernel(c.x, c.row_start, radius, y0, y1, out), _row_parts(c, map_rows))
+    return out
 
 
 @numba.njit(cache=True, nogil=True)
-def _widths_kernel(x, rs, radius, out):
+def _widths_kernel(x, rs, radius, y0, y1, out):
     buf = np.empty(2 * radius + 2)
-    for y in range(rs.size - 1):
+    for y in range(y0, y1):
         a0, a1 = rs[y], rs[y + 1]
         for a in range(a0, a1):
             lo = max(a0, a - radius)
@@ -128,24 +156,27 @@ def _descriptor_kernel(img, mask, x, rows, hw, ox, oy, which, out):
         k = 0
         for yo in oy:
             yy = rows[a] + yo
+            y_in = 0.0 <= yy <= h - 1.001
+            y0 = int(yy)
+            fy = yy - y0
+            ym = int(yy + 0.5)
             for xo in ox:
                 xx = x[a] + xo * hw[a]
-                if not (0.0 <= yy <= h - 1.001 and 0.0 <= xx <= w - 1.001):
+                if not (y_in and 0.0 <= xx <= w - 1.001):
                     out[a, k] = -1.0  # off the image: no evidence either way
                     k += 1
                     continue
-                if not mask[int(yy + 0.5), int(xx + 0.5)]:
+                if not mask[ym, int(xx + 0.5)]:
                     # off the lit object: what lies there differs between the views (a limb, the
                     # background), so it is no evidence either way
                     out[a, k] = -1.0
                     k += 1
                     continue
-                y0 = int(yy)
-                fy = yy - y0
                 x0 = int(xx)
                 fx = xx - x0
-                v = ((img[y0, x0] * (1 - fx) + img[y0, x0 + 1] * fx) * (1 - fy)
-                     + (img[y0 + 1, x0] * (1 - fx) + img[y0 + 1, x0 + 1] * fx) * fy)
+                v = img[y0, x0] * (1 - fx) + img[y0, x0 + 1] * fx
+                if fy != 0.0:  # on a pixel row (the offsets are whole rows) the row below weighs 0 exactly
+                    v = v * (1 - fy) + (img[y0 + 1, x0] * (1 - fx) + img[y0 + 1, x0 + 1] * fx) * fy
                 out[a, k] = v
                 tot += v
                 cnt += 1
@@ -159,7 +190,7 @@ def _descriptor_kernel(img, mask, x, rows, hw, ox, oy, which, out):
 
 def texture_descriptors(white: np.ndarray, c: Crossings, widths: np.ndarray,
                         mask: np.ndarray | None = None, near: bool = False,
-                        rows: np.ndarray | None = None) -> np.ndarray:
+                        rows: np.ndarray | None = None, map_rows: MapRows | None = None) -> np.ndarray:
     """(N, K) float32 gain-normalised samples of the white image around each crossing.
 
     Samples sit at multiples of the local half-period across the fringe and a few rows along it, so
@@ -169,6 +200,7 @@ def texture_descriptors(white: np.ndarray, c: Crossings, widths: np.ndarray,
     out of the comparison: a sentinel rather than NaN keeps the comparison loop free of branches.
     near : the short-span descriptor (for matching once the alignment is known).
     rows : optional image rows whose crossings are wanted; the others get no samples (-1).
+    map_rows : optional runner of ranges of the wanted crossings (see ``MapRows``).
     """
     ox, oy = (_NEAR_X, _NEAR_Y) if near else (_OFFSETS_X, _OFFSETS_Y)
     out = np.empty((len(c), ox.size * oy.size), np.float32)
@@ -183,8 +215,11 @@ def texture_descriptors(white: np.ndarray, c: Crossings, widths: np.ndarray,
         which = np.concatenate([np.arange(rs[y], rs[y + 1]) for y in rows]) if rows.size else np.zeros(0, np.int64)
     hw = np.maximum(np.asarray(widths, np.float64), 1.0)
     m = np.ones(white.shape, np.bool_) if mask is None else np.asarray(mask, np.bool_)
-    return _descriptor_kernel(np.asarray(white, np.float32), m, c.x, c.rows.astype(np.float64), hw,
-                              ox.astype(np.float64), oy.astype(np.float64), which.astype(np.int64), out)
+    img, rows_f, ox, oy, which = (np.asarray(white, np.float32), c.rows.astype(np.float64), ox.astype(np.float64),
+                                  oy.astype(np.float64), which.astype(np.int64))
+    parts = _split(np.ones(which.size), 2) if map_rows is not None else [(0, which.size)]
+    (map_rows or _in_turn)(lambda i0, i1: _descriptor_kernel(img, m, c.x, rows_f, hw, ox, oy, which[i0:i1], out), parts)
+    return out
 
 
 @numba.njit(cache=True, nogil=True)
@@ -195,6 +230,21 @@ def _pair_cost(a, b, lf, rf, lgl, lgr, rgl, rgr, tex_s, wid_s):
     at 3.  Width: the best of the two sides' log width ratios (an occlusion next to one crossing
     spoils one side only), capped at 3; ``lgl`` etc. are log gaps, NaN where there is no neighbour.
     """
+    c, nq = _texture_cost(a, b, lf, rf, tex_s)
+    return c, _width_cost(a, b, lgl, lgr, rgl, rgr, wid_s), nq
+
+
+@numba.njit(cache=True, nogil=True)
+def _texture_cost(a, b, lf, rf, tex_s):
+    # the texture part of _pair_cost: (cost, samples compared)
+    tc, nq = _abs_diff_sum(a, b, lf, rf)
+    return min(tc / max(nq, 1) / tex_s, 3.0), nq
+
+
+@numba.njit(cache=True, nogil=True, fastmath={"reassoc"})
+def _abs_diff_sum(a, b, lf, rf):
+    # sum of |lf[a] - rf[b]| over the samples both have, and their number.  The sum may be taken in
+    # any order (it vectorises): float32 differences of gain-normalised samples add up exactly in float64
     tc = 0.0
     nq = 0
     for q in range(lf.shape[1]):
@@ -203,7 +253,12 @@ def _pair_cost(a, b, lf, rf, lgl, lgr, rgl, rgr, tex_s, wid_s):
         both = (u >= 0.0) & (v >= 0.0)
         tc += both * abs(u - v)
         nq += both
-    c = min(tc / max(nq, 1) / tex_s, 3.0)
+    return tc, nq
+
+
+@numba.njit(cache=True, nogil=True)
+def _width_cost(a, b, lgl, lgr, rgl, rgr, wid_s):
+    # the width part of _pair_cost
     wc = 3.0
     t = abs(lgl[a] - rgl[b])  # NaN (compares false) where a side has no neighbour
     if t < 3.0 * wid_s:
@@ -211,7 +266,7 @@ def _pair_cost(a, b, lf, rf, lgl, lgr, rgl, rgr, tex_s, wid_s):
     t = abs(lgr[a] - rgr[b])
     if t < wc * wid_s:
         wc = t / wid_s
-    return c, wc, nq
+    return wc
 
 
 @numba.njit(cache=True, nogil=True)
@@ -249,15 +304,19 @@ def _dp_rows(lx, lp, lrs, lw, lgl, lgr, lf, rx, rp, rrs, rw, rgl, rgr, rf, prior
                 b = ra + j - 1
                 # outside the disparity window only skips are possible: the cell stays cheap
                 if lp[a] == rp[b] and rx[b] >= xlo and rx[b] <= xhi:
-                    c, wc, nq = _pair_cost(a, b, lf, rf, lgl, lgr, rgl, rgr, tex_s, wid_s)
-                    c += wc
+                    # texture last, and only where the other terms leave the match cheaper than a skip
+                    # (it is >= 0 and rounding is monotone: the same choice as with it)
+                    wc = _width_cost(a, b, lgl, lgr, rgl, rgr, wid_s)
+                    pc = 0.0
                     if prior[a] == prior[a]:  # not NaN
                         hw = max(lw[a], 1.0)
-                        c += min(abs(rx[b] - prior[a]) / (hw * pri_s), 3.0)
-                    t = D[i - 1, j - 1] + c
-                    if t < best:
-                        best = t
-                        bb = 0
+                        pc = min(abs(rx[b] - prior[a]) / (hw * pri_s), 3.0)
+                    if D[i - 1, j - 1] + (wc + pc) < best:
+                        c, nq = _texture_cost(a, b, lf, rf, tex_s)
+                        t = D[i - 1, j - 1] + ((c + wc) + pc)
+                        if t < best:
+                            best = t
+                            bb = 0
                 D[i, j] = best
                 B[i, j] = bb
         # best end state: a row ends on its last match, the rest left unmatched at the edge cost
@@ -296,6 +355,7 @@ def _dp_rows_sparse(lx, lp, lrs, lw, lgl, lgr, lf, rx, rp, rrs, rw, rgl, rgr, rf
     # a prefix minimum over j kept in a Fenwick tree while i advances.  With narrow windows (the
     # passes after the first) this costs the candidates, not the n x m cells.
     oe = edge_frac * occ
+    useless = 2.0 * occ if edge_frac <= 1.0 else np.inf
     for y in rows:
         la, lb = lrs[y], lrs[y + 1]
         ra, rb = rrs[y], rrs[y + 1]
@@ -309,21 +369,41 @@ def _dp_rows_sparse(lx, lp, lrs, lw, lgl, lgr, lf, rx, rp, rrs, rw, rgl, rgr, rf
         cj = np.empty(cap, np.int64)
         cf = np.empty(cap, np.float64)
         k = 0
+        j0, j1 = 0, 0
         for i in range(n):
             a = la + i
             xlo = lx[a] - dhi[a]
             xhi = lx[a] - dlo[a]
-            j0 = np.searchsorted(rx[ra:rb], xlo)
-            j1 = np.searchsorted(rx[ra:rb], xhi, side="right")
+            # the window in the right row (np.searchsorted left and right), walked on from the last
+            # crossing's: windows move along the row with it
+            while j0 < m and rx[ra + j0] < xlo:
+                j0 += 1
+            while j0 > 0 and rx[ra + j0 - 1] >= xlo:
+                j0 -= 1
+            while j1 < m and rx[ra + j1] <= xhi:
+                j1 += 1
+            while j1 > 0 and rx[ra + j1 - 1] > xhi:
+                j1 -= 1
             for j in range(j0, j1):
                 b = ra + j
                 if lp[a] != rp[b]:
                     continue
-                c, wc, nq = _pair_cost(a, b, lf, rf, lgl, lgr, rgl, rgr, tex_s, wid_s)
-                c += wc
+                # a pair costing at least two skips is never on a best path (two interior skips, or
+                # cheaper edge ones, replace it at no more cost): it is no candidate, and its texture
+                # is only compared where the other terms leave it below that
+                pc = 0.0
                 if prior[a] == prior[a]:  # not NaN
                     hw = max(lw[a], 1.0)
-                    c += min(abs(rx[b] - prior[a]) / (hw * pri_s), 3.0)
+                    pc = min(abs(rx[b] - prior[a]) / (hw * pri_s), 3.0)
+                if pc >= useless:
+                    continue
+                wc = _width_cost(a, b, lgl, lgr, rgl, rgr, wid_s)
+                if wc + pc >= useless:
+                    continue
+                c, nq = _texture_cost(a, b, lf, rf, tex_s)
+                c = (c + wc) + pc
+                if c >= useless:
+                    continue
                 if k == cap:  # wide windows: grow the candidate buffers
                     cap *= 2
                     ci2, cj2, cf2 = np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(cap, np.float64)
@@ -391,21 +471,23 @@ def _dp_rows_sparse(lx, lp, lrs, lw, lgl, lgr, lf, rx, rp, rrs, rw, rgl, rgr, rf
 
 def crossing_features(left: Crossings, right: Crossings, white_left: np.ndarray, white_right: np.ndarray,
                       masks: tuple[np.ndarray, np.ndarray] | None = None, near: bool = False,
-                      widths: tuple[np.ndarray, np.ndarray] | None = None, rows: np.ndarray | None = None):
+                      widths: tuple[np.ndarray, np.ndarray] | None = None, rows: np.ndarray | None = None,
+                      map_rows: MapRows | None = None):
     """(left widths, left descriptors, right widths, right descriptors) for :func:`match_rows`
     (``widths``: the two local widths if already known; ``rows``: only the crossings of these rows
-    get descriptors)."""
-    lw, rw = widths if widths is not None else (local_widths(left), local_widths(right))
+    get descriptors; ``map_rows``: optional runner of row ranges, see ``MapRows``)."""
+    lw, rw = widths if widths is not None else (local_widths(left, map_rows=map_rows),
+                                                local_widths(right, map_rows=map_rows))
     ml, mr = masks if masks is not None else (None, None)
-    return (lw, texture_descriptors(white_left, left, lw, ml, near, rows), rw,
-            texture_descriptors(white_right, right, rw, mr, near, rows))
+    return (lw, texture_descriptors(white_left, left, lw, ml, near, rows, map_rows), rw,
+            texture_descriptors(white_right, right, rw, mr, near, rows, map_rows))
 
 
 def match_rows(left: Crossings, right: Crossings, white_left: np.ndarray, white_right: np.ndarray,
                options: MatchOptions | None = None, prior_x_right: np.ndarray | None = None,
                disparity_window_px: tuple[np.ndarray, np.ndarray] | None = None,
                rows: np.ndarray | None = None, features: tuple | None = None,
-               gaps: tuple | None = None) -> np.ndarray:
+               gaps: tuple | None = None, map_rows: MapRows | None = None) -> np.ndarray:
     """Match left to right crossings, row by row.
 
     left, right : crossings of the two rectified views (same number of rows).
@@ -417,6 +499,7 @@ def match_rows(left: Crossings, right: Crossings, white_left: np.ndarray, white_
     features : optional (left widths, left descriptors, right widths, right descriptors) computed
         once by :func:`crossing_features` (reused across passes).
     gaps : optional (log_side_gaps(left), log_side_gaps(right)), likewise.
+    map_rows : optional runner of ranges of ``rows`` (see ``MapRows``): the rows are independent.
     Returns (N_left,) int64: index into ``right`` of each left crossing's match, -1 where unmatched.
     """
     o = options or MatchOptions()
@@ -439,16 +522,63 @@ def match_rows(left: Crossings, right: Crossings, white_left: np.ndarray, white_
     # the same optimum two ways: over all n x m cells when most pairs are candidates (the full range),
     # over the candidate pairs alone when a window leaves a few per crossing (cost linear in them)
     dp = _dp_rows_sparse if disparity_window_px is not None else _dp_rows
-    return dp(left.x, left.polarity, left.row_start, lw, lgl, lgr, lf, right.x, right.polarity,
-              right.row_start, rw, rgl, rgr, rf, prior, o.occlusion_cost, o.edge_skip_fraction,
-              o.texture_scale, o.width_scale, o.prior_scale,
-              dlo, dhi, rows, match)
+
+    def run(i0: int, i1: int) -> np.ndarray:
+        return dp(left.x, left.polarity, left.row_start, lw, lgl, lgr, lf, right.x, right.polarity,
+                  right.row_start, rw, rgl, rgr, rf, prior, o.occlusion_cost, o.edge_skip_fraction,
+                  o.texture_scale, o.width_scale, o.prior_scale, dlo, dhi, rows[i0:i1], match)
+
+    if map_rows is None:
+        return run(0, rows.size)
+    # a row costs about its cells (the full DP) or its crossings (the candidate DP)
+    nl, nr = np.diff(left.row_start)[rows], np.diff(right.row_start)[rows]
+    map_rows(run, _split(nl * nr + 1 if disparity_window_px is None else nl + 1, 2))
+    return match
+
+
+@dataclass(frozen=True, eq=False)
+class CurveOrder:
+    """Left crossings by fringe curve, then row (``order = np.lexsort((rows, labels))``), with their
+    labels and rows in that order: what every prior pass walks, sorted once."""
+
+    order: np.ndarray
+    labels: np.ndarray
+    rows: np.ndarray
+
+    @classmethod
+    def of(cls, rows: np.ndarray, labels: np.ndarray) -> CurveOrder:
+        lab = np.asarray(labels, np.int64)
+        rows = np.asarray(rows)
+        if lab.size and lab.min() >= 0 and lab.max() < lab.size and np.all(np.diff(rows) >= 0):
+            # crossings come row by row, so a stable sort by label alone is the lexsort; labels that
+            # are crossing indices (link_fringe_curves) sort by counting
+            order = _counting_sort(lab)
+        else:
+            order = np.lexsort((rows, lab))
+        return cls(order, lab[order], rows[order])
+
+
+@numba.njit(cache=True, nogil=True)
+def _counting_sort(keys):
+    # stable argsort of keys in 0..n-1
+    n = keys.size
+    start = np.zeros(n + 1, np.int64)
+    for i in range(n):
+        start[keys[i] + 1] += 1
+    for k in range(n):
+        start[k + 1] += start[k]
+    order = np.empty(n, np.int64)
+    for i in range(n):
+        order[start[keys[i]]] = i
+        start[keys[i]] += 1
+    return order
 
 
 def disparity_prior(left: Crossings, right: Crossings, match: np.ndarray, labels: np.ndarray | None = None,
                     rows_radius: int = 12, cols_radius_widths: float = 4.0, min_votes: int = 3,
                     widths: np.ndarray | None = None, need: np.ndarray | None = None,
-                    curve_order: np.ndarray | None = None, fallback_rows_radius: int | None = None) -> np.ndarray:
+                    curve_order: np.ndarray | CurveOrder | None = None, fallback_rows_radius: int | None = None,
+                    map_rows: MapRows | None = None) -> np.ndarray:
     """Robust expected right column of every left crossing from its neighbours' matches.
 
     With ``labels`` (fringe curves, see :func:`fringescan.core.axis.link_fringe_curves`), the
@@ -457,10 +587,11 @@ def disparity_prior(left: Crossings, right: Crossings, match: np.ndarray, labels
     than ``min_votes`` matches), those within ``rows_radius`` rows and ``cols_radius_widths`` local
     fringe widths.  The median of their disparities outvotes a row whose matcher slipped by a fringe.
     need : optional (N_left,) bool, the crossings whose prior is wanted (the rest stay NaN).
-    curve_order : optional ``np.lexsort((left.rows, labels))`` when the caller has it already.
+    curve_order : optional ``np.lexsort((left.rows, labels))`` or :class:`CurveOrder` when the caller has it.
     fallback_rows_radius : rows of the neighbourhood without curves (default ``rows_radius``): a long
         stretch of one fringe curve outvotes a slip, but a tall window of other fringes mixes in the
         disparities of rows far away (a slanted surface) and biases the prior.
+    map_rows : optional runner of ranges of crossings (see ``MapRows``).
     Returns (N_left,) float64, NaN where no neighbour matched.
     """
     out = np.full(len(left), np.nan)
@@ -469,62 +600,135 @@ def disparity_prior(left: Crossings, right: Crossings, match: np.ndarray, labels
     if not ok.any():
         return out
     rows = left.rows
-    disp = np.where(ok, left.x - right.x[np.maximum(match, 0)], np.nan)
+    disp = _disparities(left.x, right.x, match)
+    run = map_rows or _in_turn
+    n = len(left)
     if labels is not None:
-        order = np.lexsort((rows, labels)) if curve_order is None else curve_order
-        _curve_prior_kernel(order, np.asarray(labels, np.int64), rows, disp, left.x, rows_radius, min_votes, need, out)
+        if not isinstance(curve_order, CurveOrder):
+            curve_order = (CurveOrder.of(rows, labels) if curve_order is None
+                           else CurveOrder(curve_order, np.asarray(labels, np.int64)[curve_order], rows[curve_order]))
+        order, lab_s, rows_s = curve_order.order, curve_order.labels, curve_order.rows
+        need_s = need[order]
+        parts = [(0, n)]
+        if map_rows is not None:  # halves of about equal need, cut between two curves
+            starts = np.r_[0, np.flatnonzero(lab_s[1:] != lab_s[:-1]) + 1, n]
+            cut = starts[min(np.searchsorted(starts, _split(need_s, 2)[0][1]), starts.size - 1)]
+            parts = [(0, int(cut)), (int(cut), n)]
+        disp_s = disp[order]
+        run(lambda s0, s1: _curve_prior_kernel(order, lab_s, rows_s, disp_s, need_s, left.x, rows_radius, min_votes,
+                                               s0, s1, out), parts)
     widths = np.maximum(local_widths(left) if widths is None else widths, 1.0)
     rr_fb = rows_radius if fallback_rows_radius is None else int(fallback_rows_radius)
-    return _prior_kernel(left.x, rows, left.row_start, disp, widths, rr_fb, cols_radius_widths, min_votes, need,
-                         out)
+    mrs, mx, md, nxt = _matched_by_row(left.x, left.row_start, disp)
+    left_to_do = need & np.isnan(out)
+    parts = _split(left_to_do, 2) if map_rows is not None else [(0, n)]
+    run(lambda a0, a1: _prior_kernel(left.x, rows, mrs, mx, md, nxt, widths, rr_fb, cols_radius_widths, min_votes,
+                                     left_to_do, a0, a1, out), parts)
+    return out
 
 
 @numba.njit(cache=True, nogil=True)
-def _curve_prior_kernel(order, labels, rows, disp, x, rr, min_votes, need, out):
-    # per fringe curve (crossings sorted by row), the median disparity of its matched crossings in a
-    # window centred on the row: centred so that a trend along the fringe (a slanted surface) gives
-    # its value at the row, not a value pulled towards the curve's middle near its ends.  The curve's
-    # matched crossings are gathered once; each window is found by bisection in them.
-    n = order.size
+def _disparities(lx, rx, match):
+    # x_left - x_right of each matched left crossing, NaN where unmatched
+    out = np.empty(lx.size)
+    for a in range(lx.size):
+        out[a] = lx[a] - rx[match[a]] if match[a] >= 0 else np.nan
+    return out
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _sorted_insert(win, wn, v):
+    # insert v into the sorted win[:wn]; returns the new length
+    i = wn
+    while i > 0 and win[i - 1] > v:
+        win[i] = win[i - 1]
+        i -= 1
+    win[i] = v
+    return wn + 1
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _sorted_remove(win, wn, v):
+    # remove one value equal to v from the sorted win[:wn]; returns the new length
+    i = np.searchsorted(win[:wn], v)
+    for q in range(i, wn - 1):
+        win[q] = win[q + 1]
+    return wn - 1
+
+
+@numba.njit(cache=True, nogil=True)
+def _curve_prior_kernel(order, lab_s, rows_s, disp_s, need_s, x, rr, min_votes, s0, s1, out):
+    # per fringe curve (crossings sorted by row; ``*_s`` are in that order), the median disparity of
+    # its matched crossings in a window centred on the row: centred so that a trend along the fringe
+    # (a slanted surface) gives its value at the row, not a value pulled towards the curve's middle
+    # near its ends.  The curve's matched crossings are gathered once; each window is found by
+    # bisection in them.  Sorted places s0..s1 (whole curves).
+    n = s1
     mrow = np.empty(n, np.int64)
     mval = np.empty(n, np.float64)
     buf = np.empty(2 * rr + 2, np.float64)
-    s = 0
+    win = np.empty(2 * rr + 2, np.float64)
+    s = s0
     while s < n:
         e = s
-        lab = labels[order[s]]
+        lab = lab_s[s]
         cnt_m = 0
-        while e < n and labels[order[e]] == lab:
-            v = disp[order[e]]
+        wanted = False
+        while e < n and lab_s[e] == lab:
+            v = disp_s[e]
             if not np.isnan(v):
-                mrow[cnt_m] = rows[order[e]]
+                mrow[cnt_m] = rows_s[e]
                 mval[cnt_m] = v
                 cnt_m += 1
+            wanted |= need_s[e]
             e += 1
-        if cnt_m >= min_votes:
-            y_first = rows[order[s]]
-            y_last = rows[order[e - 1]]
+        if cnt_m >= min_votes and wanted:
+            y_first = rows_s[s]
+            y_last = rows_s[e - 1]
+            # the window's matches kept sorted (win[:wn] = mval[w_lo:w_hi]): the window slides down the
+            # curve, so each row removes and inserts a few values instead of selecting among all
+            w_lo, w_hi, wn = 0, 0, 0
+            lo, hi = 0, 0
             for k in range(s, e):
-                a = order[k]
-                if not need[a]:
+                if not need_s[k]:
                     continue
-                y = rows[a]
+                y = rows_s[k]
                 r = min(rr, y - y_first, y_last - y)
                 if r < 8:
                     r = min(rr, 8)  # too close to an end for a centred window: take a short one
-                lo = np.searchsorted(mrow[:cnt_m], y - r)
-                hi = np.searchsorted(mrow[:cnt_m], y + r, side="right")
+                # the window's bounds in the matches (np.searchsorted left and right), walked on from
+                # the last ones: both move down the curve with the row
+                while lo < cnt_m and mrow[lo] < y - r:
+                    lo += 1
+                while lo > 0 and mrow[lo - 1] >= y - r:
+                    lo -= 1
+                while hi < cnt_m and mrow[hi] <= y + r:
+                    hi += 1
+                while hi > 0 and mrow[hi - 1] > y + r:
+                    hi -= 1
                 cnt = min(hi - lo, buf.size)
-                if cnt >= min_votes:
+                if cnt < min_votes:
+                    continue
+                if hi - lo > buf.size:  # more than one match per row: the first ones, as they come
                     for q in range(cnt):
                         buf[q] = mval[lo + q]
-                    out[a] = x[a] - median(buf, cnt)
+                    out[order[k]] = x[order[k]] - median(buf, cnt)
+                    continue
+                if lo < w_lo or hi < w_hi or lo >= w_hi:
+                    w_lo, w_hi, wn = lo, lo, 0  # not a slide: start afresh
+                for q in range(w_lo, lo):
+                    wn = _sorted_remove(win, wn, mval[q])
+                for q in range(max(w_hi, lo), hi):
+                    wn = _sorted_insert(win, wn, mval[q])
+                w_lo, w_hi = lo, hi
+                med = win[wn // 2] if wn % 2 == 1 else 0.5 * (win[wn // 2 - 1] + win[wn // 2])
+                out[order[k]] = x[order[k]] - med
         s = e
     return out
 
 
 @numba.njit(cache=True, nogil=True)
-def _prior_kernel(x, rows, rs, disp, widths, rr, cw, min_votes, need, out):
+def _matched_by_row(x, rs, disp):
     # the matched crossings alone, row by row, and for each row the next row holding any: a window of
     # rows costs what it holds, not its height (a coarse pass matched one row in several)
     h = rs.size - 1
@@ -544,17 +748,38 @@ def _prior_kernel(x, rows, rs, disp, widths, rr, cw, min_votes, need, out):
     nxt[h] = h
     for y in range(h - 1, -1, -1):
         nxt[y] = y if mrs[y + 1] > mrs[y] else nxt[y + 1]
+    return mrs, mx[:k], md[:k], nxt
+
+
+@numba.njit(cache=True, nogil=True)
+def _prior_kernel(x, rows, mrs, mx, md, nxt, widths, rr, cw, min_votes, need, a0, a1, out):
+    # the crossings a0..a1 (see _matched_by_row for the first four arrays)
+    h = mrs.size - 1
     buf = np.empty(4096, np.float64)
-    for a in range(n):
+    # where the last window began in each row: the crossings of a row come in order, so each window
+    # row's start is walked on from there (np.searchsorted's answer, found in a few steps)
+    hint = mrs[:-1].copy()
+    y_last = -1
+    for a in range(a0, a1):
         if out[a] == out[a] or not need[a]:
             continue  # already set from its fringe curve, or not wanted
         y = rows[a]
+        if y != y_last:
+            for yy in range(max(0, y - rr), min(h - 1, y + rr) + 1):
+                hint[yy] = mrs[yy]
+            y_last = y
         rad = cw * widths[a]
         cnt = 0
         yy = nxt[max(0, y - rr)]
         y_end = min(h - 1, y + rr)
         while yy <= y_end:
-            b = mrs[yy] + np.searchsorted(mx[mrs[yy]:mrs[yy + 1]], x[a] - rad)
+            b = hint[yy]
+            t = x[a] - rad
+            while b < mrs[yy + 1] and mx[b] < t:
+                b += 1
+            while b > mrs[yy] and mx[b - 1] >= t:
+                b -= 1
+            hint[yy] = b
             while b < mrs[yy + 1] and mx[b] <= x[a] + rad:
                 if cnt < 4096:
                     buf[cnt] = md[b]
@@ -567,26 +792,47 @@ def _prior_kernel(x, rows, rs, disp, widths, rr, cw, min_votes, need, out):
 
 
 @numba.njit(cache=True, nogil=True)
-def _near_mask(x, rows, rs, seeds, widths, rr, cw):
-    """(N,) bool: crossings within ``rr`` rows and ``cw`` local widths of a seed (its prior neighbourhood)."""
+def _near_mask(x, rows, rs, seeds, widths, rr, cw, a0, a1):
+    """(N,) bool: crossings within ``rr`` rows and ``cw`` local widths of a seed among a0..a1 (its prior
+    neighbourhood)."""
     h = rs.size - 1
     out = np.zeros(x.size, np.bool_)
-    for a in range(x.size):
+    # per window row, the last seed's marked range [first, end): the seeds of a row come in order, so
+    # the next range starts from there and skips what that one marked
+    first = rs[:-1].copy()
+    end = rs[:-1].copy()
+    y_last = -1
+    for a in range(a0, a1):
         if not seeds[a]:
             continue
+        y = rows[a]
+        if y != y_last:
+            for yy in range(max(0, y - rr), min(h, y + rr + 1)):
+                first[yy] = rs[yy]
+                end[yy] = rs[yy]
+            y_last = y
         rad = cw * widths[a]
-        for yy in range(max(0, rows[a] - rr), min(h, rows[a] + rr + 1)):
-            b = rs[yy] + np.searchsorted(x[rs[yy]:rs[yy + 1]], x[a] - rad)
-            while b < rs[yy + 1] and x[b] <= x[a] + rad:
-                out[b] = True
+        t = x[a] - rad
+        for yy in range(max(0, y - rr), min(h, y + rr + 1)):
+            b = first[yy]  # np.searchsorted(row, t), walked on from the last range's start
+            while b < rs[yy + 1] and x[b] < t:
                 b += 1
+            while b > rs[yy] and x[b - 1] >= t:
+                b -= 1
+            start = max(b, end[yy]) if b >= first[yy] else b
+            first[yy] = b
+            while start < rs[yy + 1] and x[start] <= x[a] + rad:
+                out[start] = True
+                start += 1
+            end[yy] = max(start, b)
     return out
 
 
 def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, white_right: np.ndarray,
                     options: MatchOptions | None = None, coarse_rows: int = 160,
                     window_widths: float = 3.0, masks: tuple[np.ndarray, np.ndarray] | None = None,
-                    with_row_matches: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+                    with_row_matches: bool = False,
+                    map_rows: MapRows | None = None) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """Match change-overs in three passes, coarse rows first, then every row near what they agree on.
 
     1. Every few rows (about ``coarse_rows`` rows in all) with the full disparity range and the
@@ -598,28 +844,32 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
     masks : optional (left, right) (H, W) bool regions of interest for the texture descriptors.
     Returns (N_left,) int64 partner index in ``right`` or -1; with ``with_row_matches`` also the
     matches of the row passes alone, before growing (what a fit that must not see a grown slip uses).
+    map_rows : optional runner of row (or crossing) ranges, ``map_rows(fn, [(lo, hi), ...]) -> [fn(lo, hi), ...]``,
+        e.g. on a caller's two threads (the kernels release the GIL); the matches are the same without it.
     """
     from .axis import link_fringe_curves
 
     o = options or MatchOptions()
     h = left.row_start.size - 1
     labels = link_fringe_curves(left.x, left.polarity, left.row_start)
-    order = np.lexsort((left.rows, labels))  # crossings by curve, then row: every prior pass walks it
+    curves = CurveOrder.of(left.rows, labels)  # every prior pass walks the crossings by curve, then row
+    order = curves.order
     step = max(1, h // max(1, coarse_rows))
     coarse = np.arange(step // 2, h, step)
     # the wide descriptors serve the coarse rows only (unless the coarse pass fails and every row runs)
-    feats = crossing_features(left, right, white_left, white_right, masks, rows=coarse)
+    feats = crossing_features(left, right, white_left, white_right, masks, rows=coarse, map_rows=map_rows)
     gaps = (log_side_gaps(left), log_side_gaps(right))  # every pass below compares the same widths
     o1 = dataclasses.replace(o, texture_scale=o.coarse_texture_scale)
-    m1 = match_rows(left, right, white_left, white_right, o1, rows=coarse, features=feats, gaps=gaps)
+    m1 = match_rows(left, right, white_left, white_right, o1, rows=coarse, features=feats, gaps=gaps, map_rows=map_rows)
     if (m1 >= 0).sum() < 20:
-        feats = crossing_features(left, right, white_left, white_right, masks, widths=(feats[0], feats[2]))
-        m1 = match_rows(left, right, white_left, white_right, o1, features=feats, gaps=gaps)
+        feats = crossing_features(left, right, white_left, white_right, masks, widths=(feats[0], feats[2]),
+                                  map_rows=map_rows)
+        m1 = match_rows(left, right, white_left, white_right, o1, features=feats, gaps=gaps, map_rows=map_rows)
         return (m1, m1.copy()) if with_row_matches else m1
     # a long stretch of the fringe curve votes: a run of rows that slipped by a period together is
     # outvoted by the rest of the curve (the median of a smooth trend is its middle value)
     prior = disparity_prior(left, right, m1, labels, rows_radius=max(3 * step + 1, h // 8), widths=feats[0],
-                            curve_order=order, fallback_rows_radius=max(6, 2 * step))
+                            curve_order=curves, fallback_rows_radius=max(6, 2 * step), map_rows=map_rows)
     hw = np.maximum(feats[0], 1.0)
     ok1 = m1 >= 0
     d1 = left.x[ok1] - right.x[m1[ok1]]
@@ -633,41 +883,48 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
     hi[has] = dp[has] + window_widths * hw[has]
     # the final pass follows the prior: close-up texture, and a row's end skips cost as much as
     # interior ones again (the prior, not the skip price, now keeps runs from slipping)
-    near = crossing_features(left, right, white_left, white_right, masks, near=True, widths=(feats[0], feats[2]))
+    near = crossing_features(left, right, white_left, white_right, masks, near=True, widths=(feats[0], feats[2]),
+                             map_rows=map_rows)
     o2 = dataclasses.replace(o, edge_skip_fraction=1.0)
     m2 = match_rows(left, right, white_left, white_right, o2, prior_x_right=prior, disparity_window_px=(lo, hi),
-                    features=near, gaps=gaps)
+                    features=near, gaps=gaps, map_rows=map_rows)
+    samples = None  # the white samples both order corrections compare (they depend on no match)
     if o.order_correction:
-        m2, _ = correct_fringe_order(left, right, m2, white_left, white_right, labels,
-                                     disparity_range_px=o.disparity_range_px, z_threshold=o.order_z_threshold,
-                                     widths=feats[0], curve_order=order)
+        m2, info = correct_fringe_order(left, right, m2, white_left, white_right, labels,
+                                        disparity_range_px=o.disparity_range_px, z_threshold=o.order_z_threshold,
+                                        widths=feats[0], curve_order=order, map_rows=map_rows)
+        samples = info.get("samples")
     row_matches = m2.copy()
     # the long-curve prior cannot follow a steep bump (a nose sticks out by several half-periods of
     # disparity from the rest of its fringe): grow the matches from close neighbours along the curve
     # (each pass recomputes the prior only near the matches the last one added: elsewhere it is unchanged)
     prior3 = np.full(len(left), np.nan)
     need = m2 < 0
-    for _ in range(o.grow_passes):
+    for p in range(o.grow_passes):
         fresh = disparity_prior(left, right, m2, labels, rows_radius=o.grow_rows_radius, widths=feats[0], need=need,
-                                curve_order=order)
+                                curve_order=curves, map_rows=map_rows)
         prior3[need] = fresh[need]
         before = m2
         if not ((m2 < 0) & np.isfinite(prior3)).any():
             break
         m2, added = grow_matches(left, right, m2, prior3, hw, near, o.disparity_range_px, o.grow_tol_widths, o,
-                                 o.grow_max_cost, gaps=gaps)
+                                 o.grow_max_cost, gaps=gaps, map_rows=map_rows)
         m2, extended = extend_runs(left, right, m2, hw, near, prior3, o.disparity_range_px, options=o,
-                                   max_cost=o.extend_max_cost, gaps=gaps)
-        if added + extended == 0:
+                                   max_cost=o.extend_max_cost, gaps=gaps, map_rows=map_rows)
+        if added + extended == 0 or p == o.grow_passes - 1:
             break
-        need = (m2 < 0) & _near_mask(left.x, left.rows, left.row_start, (m2 >= 0) & (before < 0), hw,
-                                     o.grow_rows_radius, 4.0)
+        seeds = (m2 >= 0) & (before < 0)
+        near_new = (map_rows or _in_turn)(
+            lambda a0, a1, seeds=seeds: _near_mask(left.x, left.rows, left.row_start, seeds, hw, o.grow_rows_radius,
+                                                   4.0, a0, a1),
+            _split(seeds, 2) if map_rows is not None else [(0, len(left))])
+        need = (m2 < 0) & np.logical_or.reduce(near_new)
     if o.order_correction and o.grow_passes > 0:
         m2, _ = correct_fringe_order(left, right, m2, white_left, white_right, labels,
                                      disparity_range_px=o.disparity_range_px, z_threshold=o.order_z_threshold,
-                                     widths=feats[0], curve_order=order)
+                                     widths=feats[0], curve_order=order, map_rows=map_rows, samples=samples)
     prior2 = disparity_prior(left, right, m2, labels, cols_radius_widths=0.75, widths=feats[0], need=m2 >= 0,
-                             curve_order=order)
+                             curve_order=curves, map_rows=map_rows)
     ok = m2 >= 0
     xr = right.x[np.maximum(m2, 0)]
     bad = ok & np.isfinite(prior2) & (np.abs(xr - prior2) > 0.5 * hw)
@@ -707,51 +964,86 @@ def _sample_row(img, y, x):
 
 
 @numba.njit(cache=True, nogil=True)
-def _order_costs_kernel(wl_img, wr_img, lx, rx, a, b, y, rrs, ra, nreg, lo_d, hi_d, ks, us):
-    """(K, M) cost of each interval (half-period a[i]..a[i]+1 on the left, partner b[i]) at each order
-    shift ks: mean |left white - gain * right white| over the samples at fractions ``us``, with a gain
-    per region and shift (NaN where fewer than 3 samples or no gain)."""
-    m, s, nk = a.size, us.size, ks.size
-    wl = np.empty((m, s))
-    wr = np.empty((nk, m, s))
-    sl = np.zeros((nk, nreg))
-    sr = np.zeros((nk, nreg))
-    n_right = rx.size
-    for i in range(m):
-        yy = y[i]
-        for q in range(s):
-            wl[i, q] = _sample_row(wl_img, yy, lx[a[i]] + us[q] * (lx[a[i] + 1] - lx[a[i]]))
-        for kk in range(nk):
+def _interval_samples(img, x, rs, us, y0, y1, out):
+    # (N, S): the white image at the fractions ``us`` of each half-period c..c+1 of rows y0..y1 (NaN
+    # for the last crossing of a row, and off the image)
+    for y in range(y0, y1):
+        for c in range(rs[y], rs[y + 1]):
+            for q in range(us.size):
+                out[c, q] = _sample_row(img, y, x[c] + us[q] * (x[c + 1] - x[c])) if c + 1 < rs[y + 1] else np.nan
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _order_sums(wl, wr, lx, rx, a, b, y, rrs, lo_d, hi_d, ks, ra, k0, k1, sl, sr):
+    # per shift k0..k1 and region, the sums of the left and right samples compared (for the gain);
+    # wl, wr: _interval_samples of the two views, interval i being (a[i], partner b[i]), compared with
+    # the right half-period ks[kk] fringes (2 ks[kk] crossings) on where that stays on the row and in
+    # the disparity range
+    s = wl.shape[1]
+    for i in range(a.size):
+        ai = a[i]
+        r = ra[i]
+        r0, r1 = rrs[y[i]], rrs[y[i] + 1]
+        for kk in range(k0, k1):
             b2 = b[i] + 2 * ks[kk]
-            good = b2 >= rrs[yy] and b2 + 1 < rrs[yy + 1]
-            b2c = min(max(b2, 0), n_right - 2)
-            d = lx[a[i]] - rx[b2c]
-            good = good and d >= lo_d and d <= hi_d
+            if not (b2 >= r0 and b2 + 1 < r1 and lo_d <= lx[ai] - rx[b2] <= hi_d):
+                continue
+            acc_l = sl[kk, r]  # the same additions in the same order, in registers
+            acc_r = sr[kk, r]
             for q in range(s):
-                v = np.nan
-                if good:
-                    v = _sample_row(wr_img, yy, rx[b2c] + us[q] * (rx[b2c + 1] - rx[b2c]))
-                wr[kk, i, q] = v
-                if not np.isnan(v) and not np.isnan(wl[i, q]):
-                    sl[kk, ra[i]] += wl[i, q]
-                    sr[kk, ra[i]] += v
-    costs = np.full((nk, m), np.nan)
-    for kk in range(nk):
-        for i in range(m):
+                v = wr[b2, q]
+                if not np.isnan(v) and not np.isnan(wl[ai, q]):
+                    acc_l += wl[ai, q]
+                    acc_r += v
+            sl[kk, r] = acc_l
+            sr[kk, r] = acc_r
+    return sl, sr
+
+
+@numba.njit(cache=True, nogil=True)
+def _order_costs_kernel(wl, wr, lx, rx, a, b, y, rrs, lo_d, hi_d, ks, ra, sl, sr, i0, i1, costs):
+    """costs[:, i0:i1] of (K, M): the cost of each interval at each order shift, mean |left white -
+    gain * right white| over its samples, with a gain per region and shift (NaN where fewer than 3
+    samples or no gain)."""
+    s = wl.shape[1]
+    for i in range(i0, i1):
+        ai = a[i]
+        r0, r1 = rrs[y[i]], rrs[y[i] + 1]
+        for kk in range(ks.size):
             g = sr[kk, ra[i]]
-            if not g > 0:
+            b2 = b[i] + 2 * ks[kk]
+            if not (g > 0 and b2 >= r0 and b2 + 1 < r1 and lo_d <= lx[ai] - rx[b2] <= hi_d):
                 continue
             gain = sl[kk, ra[i]] / max(g, 1e-9)
             tot = 0.0
             cnt = 0
             for q in range(s):
-                v = wr[kk, i, q]
-                if not np.isnan(v) and not np.isnan(wl[i, q]):
-                    tot += abs(wl[i, q] - gain * v)
+                v = wr[b2, q]
+                if not np.isnan(v) and not np.isnan(wl[ai, q]):
+                    tot += abs(wl[ai, q] - gain * v)
                     cnt += 1
             if cnt >= 3:
                 costs[kk, i] = tot / cnt
     return costs
+
+
+@numba.njit(cache=True, nogil=True)
+def _shift_stats(costs, i0, ra, nreg):
+    # per shift and region: the intervals costed at both that shift and the current order, and the
+    # sum and sum of squares of the cost differences
+    nk, m = costs.shape
+    cnt = np.zeros((nk, nreg))
+    s1 = np.zeros((nk, nreg))
+    s2 = np.zeros((nk, nreg))
+    for k in range(nk):
+        for i in range(m):
+            if np.isfinite(costs[k, i]) and np.isfinite(costs[i0, i]):
+                d = costs[k, i] - costs[i0, i]
+                cnt[k, ra[i]] += 1.0
+                s1[k, ra[i]] += d
+                s2[k, ra[i]] += d * d
+    return cnt, s1, s2
 
 
 @numba.njit(cache=True, nogil=True)
@@ -810,17 +1102,34 @@ def match_regions(left: Crossings, right: Crossings, match: np.ndarray, labels: 
         return np.full(n, -1, np.int64)
     rows = left.rows
     hw = np.maximum(local_widths(left) if widths is None else np.asarray(widths, np.float64), 1.0)
-    disp = np.where(ok, left.x - right.x[np.maximum(match, 0)], np.nan)
+    disp = _disparities(left.x, right.x, np.asarray(match, np.int64))
     order = np.lexsort((rows, labels)) if curve_order is None else curve_order
     return _regions_kernel(np.asarray(match, np.int64), rows, np.asarray(labels, np.int64), disp, hw,
                            float(max_jump_widths), np.asarray(order, np.int64))
+
+
+def order_samples(left: Crossings, right: Crossings, white_left: np.ndarray, white_right: np.ndarray,
+                  map_rows: MapRows | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(left (N_left, S), right (N_right, S)) float64: each view's white image at the fractions
+    ``_ORDER_U`` of every half-period between a crossing and the next on its row (NaN after a row's
+    last crossing), what :func:`correct_fringe_order` compares; they depend on no match, so a caller
+    correcting twice samples once.  map_rows : optional runner of row ranges (``MapRows``)."""
+    out = []
+    for c, img in ((left, white_left), (right, white_right)):
+        img = np.asarray(img, np.float32)
+        o = np.empty((len(c), _ORDER_U.size))
+        (map_rows or _in_turn)(lambda y0, y1, c=c, img=img, o=o: _interval_samples(img, c.x, c.row_start, _ORDER_U,
+                                                                                   y0, y1, o), _row_parts(c, map_rows))
+        out.append(o)
+    return out[0], out[1]
 
 
 def correct_fringe_order(left: Crossings, right: Crossings, match: np.ndarray, white_left: np.ndarray,
                          white_right: np.ndarray, labels: np.ndarray, shifts: int = 2,
                          disparity_range_px: tuple[float, float] = (-1e9, 1e9), min_intervals: int = 20,
                          z_threshold: float = 4.0, widths: np.ndarray | None = None,
-                         curve_order: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
+                         curve_order: np.ndarray | None = None, map_rows: MapRows | None = None,
+                         samples: tuple | None = None) -> tuple[np.ndarray, dict]:
     """Re-decide the fringe order of every region of matches from the texture of the whole region.
 
     A fringe cannot be told from the one a period away by the fringes themselves; a row matcher
@@ -836,8 +1145,11 @@ def correct_fringe_order(left: Crossings, right: Crossings, match: np.ndarray, w
     white_left, white_right : (H, W) rectified white images, grey levels.
     labels : fringe curve labels of the left crossings (:func:`fringescan.core.axis.link_fringe_curves`).
     disparity_range_px : allowed ``x_left - x_right``; an order that leaves it is not considered.
-    curve_order : as in :func:`match_regions`.
-    Returns (corrected match (N_left,) int64, info dict: regions, shifted (regions moved), moved (crossings moved)).
+    curve_order : as in :func:`match_regions`.  map_rows : optional runner of ranges of intervals (``MapRows``).
+    samples : optional :func:`order_samples` of these crossings and images (``info["samples"]`` of an
+        earlier call), computed here otherwise.
+    Returns (corrected match (N_left,) int64, info dict: regions, shifted (regions moved), moved (crossings
+    moved), samples (what ``samples`` takes; absent when no interval was compared)).
     """
     match = np.asarray(match, np.int64).copy()
     info = {"regions": 0, "shifted": 0, "moved": 0}
@@ -857,20 +1169,27 @@ def correct_fringe_order(left: Crossings, right: Crossings, match: np.ndarray, w
     ra = reg[a]
     lo_d, hi_d = disparity_range_px
     ks = np.arange(-shifts, shifts + 1)
-    costs = _order_costs_kernel(np.asarray(white_left, np.float32), np.asarray(white_right, np.float32), left.x, right.x,
-                                a, b, y, rrs, ra, nreg, float(lo_d), float(hi_d), ks, _ORDER_U)
+    # samples and costs by ranges of intervals (on the caller's threads, if any), the per-region
+    # gains in between from all of them in order (the same sums either way)
+    run = map_rows or _in_turn
+    wl, wr = samples if samples is not None else order_samples(left, right, white_left, white_right, map_rows)
+    info["samples"] = (wl, wr)
+    lo_d, hi_d = float(lo_d), float(hi_d)
+    sl, sr = np.zeros((ks.size, nreg)), np.zeros((ks.size, nreg))
+    run(lambda k0, k1: _order_sums(wl, wr, left.x, right.x, a, b, y, rrs, lo_d, hi_d, ks, ra, k0, k1, sl, sr),
+        [(0, ks.size // 2), (ks.size // 2, ks.size)] if map_rows is not None else [(0, ks.size)])
+    costs = np.full((ks.size, a.size), np.nan)
+    run(lambda i0, i1: _order_costs_kernel(wl, wr, left.x, right.x, a, b, y, rrs, lo_d, hi_d, ks, ra, sl, sr, i0, i1,
+                                           costs), _split(np.ones(a.size), 2) if map_rows is not None else [(0, a.size)])
     i0 = int(np.flatnonzero(ks == 0)[0])
     shift_of = np.zeros(nreg, np.int64)
     best_mean = np.zeros(nreg)
     n_int = np.bincount(ra, minlength=nreg)
+    counts, sums, sums2 = _shift_stats(costs, i0, ra, nreg)
     for i, k in enumerate(ks):
         if k == 0:
             continue
-        pair = np.isfinite(costs[i]) & np.isfinite(costs[i0])
-        dlt = np.where(pair, costs[i] - costs[i0], 0.0)
-        cnt = np.bincount(ra, pair.astype(np.float64), nreg)
-        s1 = np.bincount(ra, dlt, nreg)
-        s2 = np.bincount(ra, dlt * dlt, nreg)
+        cnt, s1, s2 = counts[i], sums[i], sums2[i]
         with np.errstate(invalid="ignore", divide="ignore"):
             mean = s1 / cnt
             var = np.maximum(s2 / cnt - mean ** 2, 1e-12)
@@ -901,10 +1220,10 @@ def correct_fringe_order(left: Crossings, right: Crossings, match: np.ndarray, w
 
 @numba.njit(cache=True, nogil=True)
 def _grow_kernel(lx, lp, lrs, rx, rp, rrs, match, prior, hw, tol, dlo, dhi, used, lf, rf, lgl, lgr, rgl, rgr,
-                 tex_s, wid_s, max_cost):
+                 tex_s, wid_s, max_cost, y0, y1):
+    # rows y0..y1 (a row's matches and used right crossings are its own)
     added = 0
-    h = lrs.size - 1
-    for y in range(h):
+    for y in range(y0, y1):
         a0, a1 = lrs[y], lrs[y + 1]
         b0, b1 = rrs[y], rrs[y + 1]
         if b1 == b0:
@@ -952,10 +1271,12 @@ def _grow_kernel(lx, lp, lrs, rx, rp, rrs, match, prior, hw, tol, dlo, dhi, used
 def grow_matches(left: Crossings, right: Crossings, match: np.ndarray, prior_x_right: np.ndarray,
                  half_widths: np.ndarray, features: tuple, disparity_range_px: tuple[float, float] = (-1e9, 1e9),
                  tol_widths: float = 0.3, options: MatchOptions | None = None,
-                 max_cost: float = 1.6, gaps: tuple | None = None) -> tuple[np.ndarray, int]:
+                 max_cost: float = 1.6, gaps: tuple | None = None,
+                 map_rows: MapRows | None = None) -> tuple[np.ndarray, int]:
     """Match each unmatched left crossing to the free right crossing of its polarity nearest its prior.
 
     gaps : optional (log_side_gaps(left), log_side_gaps(right)), computed once by a caller that calls often.
+    map_rows : optional runner of row ranges (``MapRows``): the rows are independent.
     prior_x_right : (N_left,) predicted right column (NaN: none), e.g. from :func:`disparity_prior`
     of the matched neighbours.  A partner is taken only within ``tol_widths`` local half-periods of
     the prediction (the next crossing of the same polarity is two half-periods away, so the choice is
@@ -971,19 +1292,22 @@ def grow_matches(left: Crossings, right: Crossings, match: np.ndarray, prior_x_r
     used = np.zeros(len(right), np.bool_)
     used[m[m >= 0]] = True
     lo, hi = disparity_range_px
-    added = _grow_kernel(left.x, left.polarity, left.row_start, right.x, right.polarity, right.row_start, m,
-                         np.asarray(prior_x_right, np.float64), np.maximum(np.asarray(half_widths, np.float64), 1.0),
-                         float(tol_widths), float(lo), float(hi), used, lf, rf, lgl, lgr, rgl, rgr,
-                         float(o.texture_scale), float(o.width_scale), float(max_cost))
-    return m, int(added)
+    prior = np.asarray(prior_x_right, np.float64)
+    hw = np.maximum(np.asarray(half_widths, np.float64), 1.0)
+    added = (map_rows or _in_turn)(
+        lambda y0, y1: _grow_kernel(left.x, left.polarity, left.row_start, right.x, right.polarity, right.row_start, m,
+                                    prior, hw, float(tol_widths), float(lo), float(hi), used, lf, rf, lgl, lgr, rgl, rgr,
+                                    float(o.texture_scale), float(o.width_scale), float(max_cost), y0, y1),
+        _row_parts(left, map_rows))
+    return m, int(sum(added))
 
 
 @numba.njit(cache=True, nogil=True)
 def _extend_kernel(lx, lp, lrs, rx, rp, rrs, match, prior, hw, step_tol, prior_tol, dlo, dhi, used, lf, rf, lgl, lgr,
-                   rgl, rgr, tex_s, wid_s, max_cost):
+                   rgl, rgr, tex_s, wid_s, max_cost, y0, y1):
+    # rows y0..y1, as in _grow_kernel
     added = 0
-    h = lrs.size - 1
-    for y in range(h):
+    for y in range(y0, y1):
         a0, a1 = lrs[y], lrs[y + 1]
         b0, b1 = rrs[y], rrs[y + 1]
         if b1 == b0:
@@ -1022,7 +1346,8 @@ def _extend_kernel(lx, lp, lrs, rx, rp, rrs, match, prior, hw, step_tol, prior_t
 def extend_runs(left: Crossings, right: Crossings, match: np.ndarray, half_widths: np.ndarray, features: tuple,
                 prior_x_right: np.ndarray | None = None, disparity_range_px: tuple[float, float] = (-1e9, 1e9),
                 step_tol_widths: float = 0.75, prior_tol_widths: float = 0.9, options: MatchOptions | None = None,
-                max_cost: float = 1.6, gaps: tuple | None = None) -> tuple[np.ndarray, int]:
+                max_cost: float = 1.6, gaps: tuple | None = None,
+                map_rows: MapRows | None = None) -> tuple[np.ndarray, int]:
     """Extend each row's runs of matches by fringe order: the crossing after a matched one is matched
     to the right crossing after its partner.
 
@@ -1032,7 +1357,7 @@ def extend_runs(left: Crossings, right: Crossings, match: np.ndarray, half_width
     neighbour (no depth jump: an occlusion edge is not crossed), agrees with ``prior_x_right`` (the
     crossings along its fringe curve, when known) within ``prior_tol_widths``, keeps the row's order,
     stays in the disparity range and costs at most ``max_cost`` in close-up texture and widths
-    (``features`` from :func:`crossing_features` with ``near=True``); ``gaps`` as in :func:`grow_matches`.
+    (``features`` from :func:`crossing_features` with ``near=True``); ``gaps``, ``map_rows`` as in :func:`grow_matches`.
     Returns (new match (N_left,) int64, number of matches added).
     """
     o = options or MatchOptions()
@@ -1043,8 +1368,11 @@ def extend_runs(left: Crossings, right: Crossings, match: np.ndarray, half_width
     used[m[m >= 0]] = True
     prior = (np.full(len(left), np.nan) if prior_x_right is None else np.asarray(prior_x_right, np.float64))
     lo, hi = disparity_range_px
-    added = _extend_kernel(left.x, left.polarity, left.row_start, right.x, right.polarity, right.row_start, m, prior,
-                           np.maximum(np.asarray(half_widths, np.float64), 1.0), float(step_tol_widths),
-                           float(prior_tol_widths), float(lo), float(hi), used, lf, rf, lgl, lgr, rgl, rgr,
-                           float(o.texture_scale), float(o.width_scale), float(max_cost))
-    return m, int(added)
+    hw = np.maximum(np.asarray(half_widths, np.float64), 1.0)
+    added = (map_rows or _in_turn)(
+        lambda y0, y1: _extend_kernel(left.x, left.polarity, left.row_start, right.x, right.polarity, right.row_start, m,
+                                      prior, hw, float(step_tol_widths), float(prior_tol_widths), float(lo), float(hi),
+                                      used, lf, rf, lgl, lgr, rgl, rgr, float(o.texture_scale), float(o.width_scale),
+                                      float(max_cost), y0, y1),
+        _row_parts(left, map_rows))
+    return m, int(sum(added))
