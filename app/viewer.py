@@ -10,6 +10,7 @@ Entity layout (world frame = left camera frame, mm, ``rr.ViewCoordinates.RDF``):
     world/left/image         per frame: that camera's white image (texture)
     timings/<stage>          per frame: stage durations, ms (Scalars)
     counters/<name>          per frame: drop and discard counters (Scalars)
+    totals/<name>            per frame: triplets accepted, reconstructed, recorded (Scalars)
     log                      warnings and errors (TextLog)
 
 Each frame sets its timelines first: ``frame`` (sequence = frame index) and ``capture_time``
@@ -248,12 +249,17 @@ def log_timings(rec: "rr.RecordingStream", timings_ms: dict[str, float]) -> None
         rec.log(f"timings/{stage}", rr.Scalars(float(value)))
 
 
+# running totals of what went well: logged apart, so that the drops view shows only what was lost
+_TOTALS = ("triplets_accepted", "reconstructed", "recorded")
+
+
 def log_counters(rec: "rr.RecordingStream", counters: dict[str, int]) -> None:
-    """Per frame: running totals of drops and discards."""
+    """Per frame: running totals of drops and discards (``counters/``), and of the triplets
+    accepted, reconstructed and recorded (``totals/``)."""
     import rerun as rr
 
     for name, value in counters.items():
-        rec.log(f"counters/{name}", rr.Scalars(float(value)))
+        rec.log(f"{'totals' if name in _TOTALS else 'counters'}/{name}", rr.Scalars(float(value)))
 
 
 def log_message(rec: "rr.RecordingStream", text: str, *, level: str = "WARN") -> None:

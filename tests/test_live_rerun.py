@@ -80,6 +80,8 @@ def test_scan_to_rrd_holds_one_cloud_per_triplet_of_the_expected_size(tmp_path, 
     assert "/world" in static
     assert [f for f, _ in rows["/timings/latency"]] == list(range(frames))
     assert [f for f, _ in rows["/counters/queue_dropped"]] == list(range(frames))
+    # the drops view holds only what was lost; the running totals of what went well are apart
+    assert "/totals/reconstructed" in rows and "/counters/reconstructed" not in rows
 
 
 def test_cli_scan_records_and_replay_streams_the_same_clouds(tmp_path):
