@@ -163,6 +163,26 @@ def _faint_box(faint: np.ndarray, pad: int) -> tuple[slice, slice] | None:
             slice(max(0, cols[0] - pad), min(w, cols[-1] + pad + 1)))
 
 
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _no_step_kernel(d, edge_px, out):
+    # out = 1 where d is valid and no valid 4-neighbour differs from it by more than edge_px
+    h, w = d.shape
+    for y in range(h):
+        for x in range(w):
+            v = d[y, x]
+            ok = np.isfinite(v)
+            if ok and y > 0 and abs(d[y - 1, x] - v) > edge_px:
+                ok = False
+            if ok and y + 1 < h and abs(d[y + 1, x] - v) > edge_px:
+                ok = False
+            if ok and x > 0 and abs(d[y, x - 1] - v) > edge_px:
+                ok = False
+            if ok and x + 1 < w and abs(d[y, x + 1] - v) > edge_px:
+                ok = False
+            out[y, x] = 1 if ok else 0
+    return out
+
+
 def attached(disparity: np.ndarray, faint: np.ndarray, edge_px: float = 1.5) -> np.ndarray:
     """(H, W) bool: the valid ``faint`` pixels of ``disparity`` joined to a valid pixel that is not
     faint by a path of 4-neighbours, none of them at a disparity step over ``edge_px``: those on a
@@ -177,20 +197,11 @@ def attached(disparity: np.ndarray, faint: np.ndarray, edge_px: float = 1.5) -> 
     if box is None:
         return out
     db, fb = d[box], np.asarray(faint, bool)[box]
-    valid = np.isfinite(db)
-    # a pixel next to a step (or an invalid pixel) joins nothing: the steps cut the surfaces apart
-    smooth = valid.copy()
-    with np.errstate(invalid="ignore"):
-        for step in (np.abs(np.diff(db, axis=0)) <= edge_px, np.abs(np.diff(db, axis=1)) <= edge_px):
-            ax = 0 if step.shape[0] == db.shape[0] - 1 else 1
-            lo = [slice(None)] * 2
-            hi = [slice(None)] * 2
-            lo[ax], hi[ax] = slice(0, -1), slice(1, None)
-            smooth[tuple(lo)] &= step | ~valid[tuple(hi)]
-            smooth[tuple(hi)] &= step | ~valid[tuple(lo)]
-    n, lab = cv2.connectedComponents(smooth.astype(np.uint8), connectivity=4)
+    # a pixel next to a step joins nothing: the steps cut the surfaces apart
+    smooth = _no_step_kernel(np.ascontiguousarray(db, np.float64), float(edge_px), np.empty(db.shape, np.uint8))
+    n, lab = cv2.connectedComponents(smooth, connectivity=4)
     plain = np.zeros(n, bool)
-    plain[lab[smooth & ~fb]] = True
+    plain[lab[(smooth > 0) & ~fb]] = True
     plain[0] = False
     out[box] = fb & plain[lab]
     return out
