@@ -12,7 +12,11 @@ a fused cloud for it:
 3. per camera, X, Y, Z and texture are super-resolved on a finer grid (``core.superres``, L1 + bilateral
    TV) from the newest frame's and the registered frames' samples; the left and right results are merged.
    X, Y, Z are solved as the range along each HR pixel's ray (the three maps under the constraint that
-   a camera's points lie on its rays), texture by the robust shift-and-add.
+   a camera's points lie on its rays), texture by the robust shift-and-add;
+4. earlier surface that the newest frame has no sample of (turned away from its cameras, behind the nose,
+   or in a hole of its maps) cannot sit on a camera grid: the window's stored samples there are returned
+   as well, merged per voxel ("carried" points), unless a newest camera sees through their place, and only
+   where every registration that moved them was anchored nearby (see ``TemporalOptions.carry``).
 
 Robustness: a frame is stored only with its self-consistent samples (outliers never enter the window); a
 registration that does not agree with the new frame drops the history; a blank frame is passed through
@@ -76,6 +80,20 @@ class TemporalOptions:
     started_iterations : caps on CPD's rigid and non-rigid EM iterations when the feature matches give it its
         start (the texture flow then refines it): the same registration on the moving heads as the full
         caps of ``cpd`` (used without a start) at about 60 % of the time.
+    carry : also return earlier surface the newest frame has no sample of (hidden from its cameras, or in
+        a hole of its maps that no newest camera contradicts), as registered points beside the maps' points.
+    carry_support_mm : a stored point is carried only within this distance of the subsample the motion was
+        fitted on (each registration of its way into the newest frame): farther, the field is extrapolated
+        (a quarter of the field's 50 mm kernel width: the motion of a turning head changes little over it).
+    carry_check_mm, carry_agree_mm, carry_max_bad : of the registration points within ``carry_check_mm`` of a
+        carried point that a newest camera sees, at most the share ``carry_max_bad`` may disagree with it by
+        more than ``max(carry_agree_mm, gate_sigmas * noise)`` (where the motion is not smooth, as between
+        chin and neck, they do); a registration point more than ``carry_hidden_mm`` behind the newest surface
+        is hidden from that camera, not in disagreement.
+    carry_max_dev_mm : a carried point's displacement may differ from its registration neighbours' by this.
+    carry_voxel_mm, carry_min_samples : carried samples are merged per voxel (mean position and colour);
+        a voxel with fewer samples than this in the 3 x 3 x 3 voxels around it is dropped (isolated samples).
+    carry_stride : the support and consistency tests are evaluated on every n-th pixel of a stored map.
     cpd, superres : options of the two stages.
     """
 
@@ -101,6 +119,16 @@ class TemporalOptions:
     feature_init: bool = True
     feature_min_inliers: int = 25
     started_iterations: tuple[int, int] = (15, 20)
+    carry: bool = True
+    carry_support_mm: float = 12.0
+    carry_check_mm: float = 12.0
+    carry_agree_mm: float = 0.5
+    carry_max_bad: float = 0.25
+    carry_hidden_mm: float = 3.0
+    carry_max_dev_mm: float = 1.0
+    carry_voxel_mm: float = 0.8
+    carry_min_samples: int = 3
+    carry_stride: int = 3
     # 1000 points query the k-d tree faster on one thread than the threads take to start
     cpd: CPDOptions = field(default_factory=lambda: CPDOptions(workers=1))
     superres: SuperResOptions = field(default_factory=SuperResOptions)
@@ -116,6 +144,10 @@ class TemporalOptions:
             raise ValueError(f"TemporalOptions.warp_stride must be an integer >= 1, got {self.warp_stride}")
         if len(self.started_iterations) != 2 or min(self.started_iterations) < 0:
             raise ValueError(f"TemporalOptions.started_iterations must be two counts >= 0, got {self.started_iterations}")
+        if int(self.carry_stride) != self.carry_stride or self.carry_stride < 1:
+            raise ValueError(f"TemporalOptions.carry_stride must be an integer >= 1, got {self.carry_stride}")
+        if not (self.carry_support_mm > 0 and self.carry_check_mm > 0 and self.carry_voxel_mm > 0):
+            raise ValueError("TemporalOptions.carry_support_mm, carry_check_mm and carry_voxel_mm must be > 0")
         if not 0 < self.age_decay <= 1:
             raise ValueError(f"TemporalOptions.age_decay must be in (0, 1], got {self.age_decay}")
 
@@ -132,6 +164,7 @@ class FusionReport:
     kept : share of the new frame's valid pixels that passed its own outlier test, per camera.
     spread_mm : per camera, the robust spread of each earlier frame's registered samples against the new
         frame (newest first), mm.
+    carried : points of earlier frames' surface returned beside the maps' points (not on the HR grids).
     maps : {"left", "right"}: the fused DenseMaps on each camera's HR grid (``scale`` times finer).
     grids : {"left", "right"}: ((u0, v0), scale) of each HR grid: HR pixel (i, j) is camera pixel
         ``u = u0 + (j + 0.5) / scale - 0.5``, ``v = v0 + (i + 0.5) / scale - 0.5``.
@@ -146,6 +179,7 @@ class FusionReport:
     noise_mm: dict[str, float] = field(default_factory=dict)
     kept: dict[str, float] = field(default_factory=dict)
     spread_mm: dict[str, list[float]] = field(default_factory=dict)
+    carried: int = 0
     maps: dict[str, DenseMaps] = field(default_factory=dict)
     grids: dict[str, tuple[tuple[float, float], float]] = field(default_factory=dict)
     timings_ms: dict[str, float] = field(default_factory=dict)
@@ -167,6 +201,8 @@ class _Stored:
     crops: dict[str, tuple] = field(default_factory=dict)
     # per camera, ORB features of the crop: (positions (n, 2) crop pixels, descriptors) or None
     features: dict[str, tuple | None] = field(default_factory=dict)
+    # per camera, (h, w) bool: keep pixels whose every registration into the newest frame was anchored
+    carry: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 class TemporalFuser:
@@ -345,13 +381,18 @@ class TemporalFuser:
                                        f"{len(self._frames)} frame(s) dropped")
                 self._frames.clear()
             else:
+                anchors = self._anchors(prev, reg, cams, report) if opt.carry else None
                 for f in self._frames:
                     for cam in f.points:
-                        f.points[cam] = reg.field.on_grid(f.points[cam], f.keep[cam], opt.warp_stride)
+                        moved = reg.field.on_grid(f.points[cam], f.keep[cam], opt.warp_stride)
+                        if anchors is not None and cam in f.carry:
+                            f.carry[cam] &= _anchored(f.points[cam], moved, f.carry[cam], anchors, opt)
+                        f.points[cam] = moved
                 lap("warp")
 
         # --- per camera: weighted samples, super-resolution ------------------------------------------
         out_pts, out_col, out_src = [], [], []
+        hr = {}         # per camera: (HR range map, NaN where not valid; origin; scale), for the carry test
         used = 1
         for cam, c in cams.items():
             u0, v0, bw, bh = c["box"]
@@ -438,10 +479,24 @@ class TemporalFuser:
             tex_hr = np.where(valid[..., None], tex_hr, 0).astype(np.uint8)
             report.maps[cam] = DenseMaps(xyz=xyz_hr, texture=tex_hr, valid=valid)
             report.grids[cam] = (sr.origin, sr.scale)
+            if opt.carry:
+                rng_map = np.full(valid.shape, np.nan, np.float32)
+                rng_map[iv, ju] = rng_hr
+                hr[cam] = (rng_map, sr.origin, sr.scale)
             out_pts.append(xyz_hr[iv, ju])
             out_col.append(tex_hr[iv, ju])
             out_src.append(np.full(len(iv), CAMERAS.index(cam), np.uint8))
             lap(f"superres_{cam}")
+
+        # --- earlier surface the newest frame has no sample of ------------------------------------------
+        if opt.carry and self._frames:
+            carried = self._carried(cams, hr)
+            if carried is not None:
+                out_pts.append(carried[0])
+                out_col.append(carried[1])
+                out_src.append(carried[2])
+                report.carried = len(carried[0])
+            lap("carry")
 
         # --- store the newest frame (its own self-consistent samples) and trim the window ------------
         self._frames.append(_Stored(
@@ -451,7 +506,8 @@ class TemporalFuser:
             colors={cam: c["tex"][c["keep"]].astype(np.float32) for cam, c in cams.items()},
             reg_points=reg_points,
             crops={cam: ((c["box"][0], c["box"][1]), c["xyz"], c["grey"], c["keep"]) for cam, c in cams.items()},
-            features=features))
+            features=features,
+            carry={cam: c["keep"].copy() for cam, c in cams.items()}))
         keep_frames = self.window - 1          # the next frame fuses with at most K - 1 earlier ones
         del self._frames[:len(self._frames) - keep_frames]
         report.fused = True
@@ -459,6 +515,88 @@ class TemporalFuser:
         report.timings_ms["total"] = 1000 * (time.perf_counter() - t_start)
         return PointCloud(np.concatenate(out_pts).astype(np.float32), np.concatenate(out_col),
                           np.concatenate(out_src))
+
+    def _anchors(self, prev: _Stored, reg: CPDResult, cams: dict, report: FusionReport) -> dict:
+        """The registration's support for the carry test: the previous frame's subsample (the points the
+        motion was fitted on, in that frame's coordinates), its displacement, and per point whether a
+        newest camera sees it moved (``seen``) and agrees with it there (``agree``)."""
+        from scipy.spatial import cKDTree
+
+        opt = self.options
+        moved = np.asarray(reg.moved, np.float64)
+        seen = np.zeros(len(moved), bool)
+        agree = np.zeros(len(moved), bool)
+        for cam, c in cams.items():
+            u0, v0 = c["box"][:2]
+            uv = project_rays(c["H"], moved, self.centres[cam])
+            refv, slope = sample_maps(c["ref"], uv[:, 0] - u0, uv[:, 1] - v0)
+            ok = np.isfinite(refv)
+            tol = max(opt.carry_agree_mm, opt.gate_sigmas * report.noise_mm[cam])
+            resid = np.linalg.norm(moved - self.centres[cam], axis=1) - refv
+            tol = tol + 0.5 * slope
+            # far behind the newest surface the point is hidden from this camera (not a disagreement)
+            seen |= ok & (resid <= tol + opt.carry_hidden_mm)
+            agree |= ok & (np.abs(resid) <= tol)
+        return dict(tree=cKDTree(prev.reg_points), disp=moved - prev.reg_points, seen=seen, bad=seen & ~agree)
+
+    def _carried(self, cams: dict, hr: dict):
+        """(points, colours, source) of the window's stored samples that the newest frame has no sample of,
+        merged per voxel; None when there are none.  A stored sample is dropped where a newest camera sees
+        a surface at it or behind it along its ray (the newest frame has it, or contradicts it: the camera
+        saw through that place), and where a fused HR map already holds it."""
+        opt = self.options
+        pts, col, src = [], [], []
+        for f in self._frames:
+            for cam in f.points:
+                if cam not in f.carry:
+                    continue
+                sel = f.carry[cam]
+                pts.append(f.points[cam][sel])
+                col.append(f.colors[cam][sel[f.keep[cam]]])
+                src.append(np.full(int(sel.sum()), CAMERAS.index(cam), np.uint8))
+        if not pts:
+            return None
+        p, colors, source = np.concatenate(pts), np.concatenate(col), np.concatenate(src)
+        ok = np.all(np.isfinite(p), axis=1)
+        p, colors, source = p[ok], colors[ok], source[ok]
+        keep = np.ones(len(p), bool)
+        for cam, c in cams.items():
+            u0, v0 = c["box"][:2]
+            uv = project_rays(c["H"], p, self.centres[cam])
+            refv, slope = sample_maps(c["ref"], uv[:, 0] - u0, uv[:, 1] - v0)
+            rng_ = np.linalg.norm(p - self.centres[cam].astype(np.float32), axis=1)
+            # hidden behind the newest surface (by more than the gate): the newest camera cannot have it
+            keep &= ~(np.isfinite(refv) & (rng_ < refv + c["gate"] + 0.5 * slope))
+            if cam in hr:
+                rmap, (ox, oy), scale = hr[cam]
+                hu = (uv[:, 0] - ox + 0.5) * scale - 0.5
+                hv = (uv[:, 1] - oy + 0.5) * scale - 0.5
+                hrv, hslope = sample_maps(rmap, hu, hv)
+                keep &= ~(np.isfinite(hrv) & (np.abs(rng_ - hrv) <= c["gate"] + 0.5 * hslope))
+        p, colors, source = p[keep], colors[keep], source[keep]
+        if not len(p):
+            return None
+        key = np.floor(p / opt.carry_voxel_mm).astype(np.int64)
+        key -= key.min(0) - 1           # a free cell on every side for the neighbourhood lookup
+        dims = key.max(0) + 2
+        flat = (key[:, 0] * dims[1] + key[:, 1]) * dims[2] + key[:, 2]
+        cells, inv, count = np.unique(flat, return_inverse=True, return_counts=True)
+        n = len(cells)
+        mean = np.stack([np.bincount(inv, p[:, k], n) for k in range(3)], 1) / count[:, None]
+        cmean = np.stack([np.bincount(inv, colors[:, k], n) for k in range(3)], 1) / count[:, None]
+        csrc = np.bincount(inv, source.astype(np.float64), n) / count
+        # an isolated sample (few samples in the 3 x 3 x 3 voxels around it) is a stray, not surface; a
+        # voxel's own count would drop sparse surface seen at a grazing angle
+        around = np.zeros(n, np.int64)
+        for dx in (-1, 0, 1):
+            for dy in (-1, 0, 1):
+                for dz in (-1, 0, 1):
+                    q = cells + (dx * dims[1] + dy) * dims[2] + dz
+                    at = np.minimum(np.searchsorted(cells, q), n - 1)
+                    around += np.where(cells[at] == q, count[at], 0)
+        good = around >= opt.carry_min_samples
+        return (mean[good].astype(np.float32), np.clip(np.rint(cmean[good]), 0, 255).astype(np.uint8),
+                (csrc[good] > 0.5).astype(np.uint8))
 
     def _feature_motion(self, prev: _Stored, cams: dict, features: dict, report: FusionReport):
         """Rigid (R, t) from ORB matches of the previous and newest frames' textures lifted to 3D by their
@@ -579,6 +717,41 @@ class TemporalFuser:
         if not seen.any():
             return 0.0
         return float(agree.sum() / seen.sum())
+
+
+def _anchored(before: np.ndarray, after: np.ndarray, mask: np.ndarray, anchors: dict,
+              opt: TemporalOptions) -> np.ndarray:
+    """(h, w) bool: the ``mask`` pixels of a stored map that one registration moved reliably: within
+    ``carry_support_mm`` of the subsample it was fitted on, no nearby registration point that a newest
+    camera sees disagreeing with it, and a displacement like that of the nearby registration points.
+    before, after : (h, w, 3) the map before and after the motion.  Evaluated on every ``carry_stride``-th
+    pixel; the other pixels take their lattice node's verdict (or their own where the node has no data)."""
+    s = opt.carry_stride
+    h, w = mask.shape
+    node = np.zeros(mask.shape, bool)
+    node[::s, ::s] = mask[::s, ::s]
+    rep = np.repeat(np.repeat(node[::s, ::s], s, 0), s, 1)[:h, :w]
+    own = mask & ~rep             # pixels whose lattice node has no data: tested themselves
+    vs, us = np.nonzero(node | own)
+    pb = before[vs, us].astype(np.float64)
+    disp = after[vs, us].astype(np.float64) - pb
+    k = 8
+    d, idx = anchors["tree"].query(pb, k=k, distance_upper_bound=opt.carry_check_mm)
+    near = np.isfinite(d)
+    m = anchors["disp"].shape[0]
+    idx = np.where(near, idx, 0)
+    ok = d[:, 0] <= opt.carry_support_mm
+    seen = near & anchors["seen"][idx]
+    bad = (near & anchors["bad"][idx]).sum(1)
+    ok &= bad <= opt.carry_max_bad * seen.sum(1)
+    wgt = near.astype(np.float64)
+    mean_disp = np.einsum("nk,nkc->nc", wgt, anchors["disp"][idx]) / np.maximum(wgt.sum(1), 1)[:, None]
+    ok &= np.linalg.norm(disp - mean_disp, axis=1) <= opt.carry_max_dev_mm
+    ok &= m > 0
+    verdict = np.zeros(mask.shape, bool)
+    verdict[vs, us] = ok
+    lattice = np.repeat(np.repeat(verdict[::s, ::s], s, 0), s, 1)[:h, :w]
+    return mask & np.where(own, verdict, lattice)
 
 
 def _grey(texture: np.ndarray) -> np.ndarray:

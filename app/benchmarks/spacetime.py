@@ -77,9 +77,11 @@ def _simulated(args: argparse.Namespace, scene: str) -> None:
             surf = visible_lit_truth_points(truth, i)
             # the measure: surface seen by at least one camera in the window (and lit)
             seen = window_seen_truth_points(truth, i, fuser.window)
-            line = (f"frame {i}: {len(res.cloud)} spatial pts, {len(out)} fused, K used {rep.frames_used}, "
-                    f"{ms:.0f} ms | mean/RMS to truth mesh: spatial {s_sp.mean:.4f}/{s_sp.rms:.4f} mm, "
-                    f"fused {s_fu.mean:.4f}/{s_fu.rms:.4f} mm (RMS {s_fu.rms / s_sp.rms:.2f}x) | completeness (1 mm) "
+            line = (f"frame {i}: {len(res.cloud)} spatial pts, {len(out)} fused ({rep.carried} carried from earlier "
+                    f"frames), K used {rep.frames_used}, {ms:.0f} ms | mean/RMS to truth mesh: spatial "
+                    f"{s_sp.mean:.4f}/{s_sp.rms:.4f} mm, fused {s_fu.mean:.4f}/{s_fu.rms:.4f} mm (RMS "
+                    f"{s_fu.rms / s_sp.rms:.2f}x); beyond 2 mm: spatial {100 * s_sp.frac_over_2mm:.3f}% (max "
+                    f"{s_sp.max:.2f} mm), fused {100 * s_fu.frac_over_2mm:.3f}% (max {s_fu.max:.2f} mm) | completeness (1 mm) "
                     f"of the surface both cameras see now {100 * completeness(res.cloud.points, surf):.1f}% -> "
                     f"{100 * completeness(out.points, surf):.1f}%, of the surface seen by a camera in the window "
                     f"{100 * completeness(res.cloud.points, seen):.1f}% -> {100 * completeness(out.points, seen):.1f}%")
@@ -145,12 +147,13 @@ def _synthetic(args: argparse.Namespace) -> None:
         reg_rms = _rms(np.linalg.norm(rep.registration.field(p0) - p1, axis=1)) if rep.registration else np.nan
         motion = _rms(np.linalg.norm(p1 - p0, axis=1))
         sp = _rms(surface_distance(face, pts, fr.t))
-        fu = _rms(surface_distance(face, out.points, fr.t))
+        d_fu = surface_distance(face, out.points, fr.t)
+        fu = _rms(d_fu)
         stages = " ".join(f"{k}={v:.0f}" for k, v in rep.timings_ms.items() if k != "total")
-        print(f"frame {fr.index}: {len(pts)} pts in, {len(out)} out, K used {rep.frames_used}: "
+        print(f"frame {fr.index}: {len(pts)} pts in, {len(out)} out ({rep.carried} carried), K used {rep.frames_used}: "
               f"{total_ms:.0f} ms [{stages}] | registration RMS {reg_rms:.3f} mm (true motion RMS "
               f"{motion:.2f} mm) | RMS to surface: spatial {sp:.3f} mm, fused {fu:.3f} mm "
-              f"({fu / sp:.2f}x) {'; '.join(rep.warnings)}", flush=True)
+              f"({fu / sp:.2f}x), fused beyond 2 mm {100 * np.mean(d_fu > 2.0):.3f}% {'; '.join(rep.warnings)}", flush=True)
     print(f"time per frame (K=3, {len(synth[-1].maps['left'].valid.nonzero()[0]) * 2 // 1000}k points): "
           f"median {np.median(totals):.0f} ms, max {np.max(totals):.0f} ms")
 
