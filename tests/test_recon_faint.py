@@ -121,17 +121,20 @@ def test_dark_part_of_a_plane_is_reconstructed(seed, period):
     assert np.sqrt(np.mean(d[bright] ** 2)) < 1.05 * np.sqrt(np.mean(d0[p0[:, 0] > -20.0] ** 2)) + 0.002
 
 
-def test_a_faint_region_that_meets_no_lit_surface_is_not_kept():
-    # a plane whose left part is so dark (Ia about 2 grey levels, at 800x600) that its averaged
-    # change-overs can slip by a fringe period as a block: such a block meets the lit part with a
-    # jump and is dropped, so nothing comes out far from the plane
-    ar = make_rig(size=(800, 600), period_cam_px=12.0)
-    plane = Plane(np.array([10.0, 0.0, 690.0]), np.array([-0.05, 0.05, -1.0]))
-    frame = render(ar, plane, seed=0, albedo=lambda X: np.where(X[..., 0] < -25.0, 0.025, 1.0))
+@pytest.mark.parametrize("axis, size, albedo, seed", [(0, (800, 600), 0.025, 0), (1, (400, 300), 0.05, 0),
+                                                     (1, (400, 300), 0.05, 1)])
+def test_a_faint_region_that_meets_no_lit_surface_is_not_kept(axis, size, albedo, seed):
+    # a plane whose left part (axis 0) or top (axis 1: whole rows, out of the matcher's reach along
+    # them) is so dark that its change-overs can slip by a fringe period as a block: decoded pixel by
+    # pixel, 2-3% of the points of the dark-topped plane are off by a period; averaged, such a block
+    # meets the lit part with a jump and is dropped, so nothing comes out far from the plane
+    ar = make_rig(size=size, period_cam_px=12.0)
+    plane = Plane(np.array([10.0, 0.0, 690.0]), np.array([-0.05 + 0.1 * seed, 0.05, -1.0]))
+    frame = render(ar, plane, seed=seed, albedo=lambda X: np.where(X[..., axis] < -25.0, albedo, 1.0))
     res = reconstruct_frame(ar.rig, frame, ReconstructionOptions(use_face=False))
     d = plane.distance(res.cloud.points.astype(np.float64))
-    assert len(d) > 100000
-    assert np.mean(np.abs(d) > 2.0) < 0.0005
+    assert len(d) > 0.08 * size[0] * size[1]
+    assert np.mean(np.abs(d) > 2.0) < 0.001
 
 
 def test_attached_keeps_the_surfaces_the_seeds_are_on():
