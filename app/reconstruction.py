@@ -20,7 +20,7 @@ import numpy as np
 
 from .core.axis import ProjectorAxis, estimate_axis, link_fringe_curves
 from .core.dense import DenseOptions, HalfPeriodPhase, half_period_phase, match_dense, smooth_disparity
-from .core.fringes import Crossings, FringeMaps, find_crossings, fringe_maps, sine_lut_from_response
+from .core.fringes import Crossings, find_crossings, fringe_maps, sine_lut_from_response
 from .core.fusion import attached, fuse_maps, left_right_consistent, remove_outliers, scattered
 from .core.localize import detect_face, finite_box, keep_rows, modulation_mask, region_from
 from .core.matching import MatchOptions, match_crossings
@@ -296,16 +296,10 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     views = per_view(lambda cam: rectify_images(rect, cam, dict(getattr(frame, cam).items())))
     clock.lap("rectify")
 
-    def decoded(cam: str) -> FringeMaps:
-        # averaged pixels decode down to the lower floor; a pixel left alone needs the higher one (the
-        # stages below take one floor, the lower, and such a pixel's modulation is cleared)
-        fm = fringe_maps(views[cam]["pos"], views[cam]["neg"], views[cam]["white"], sine_lut, o.faint_snr,
-                         o.faint_sigma_px, plain_floor=o.min_modulation)
-        if fm.averaged is None and o.faint_snr > 0:
-            fm.modulation[fm.modulation < o.min_modulation] = 0.0
-        return fm
-
-    fms = per_view(decoded)
+    # averaged pixels decode down to the lower floor; a pixel left alone needs the higher one (the
+    # stages below take one floor, the lower, and such a pixel's modulation is cleared)
+    fms = per_view(lambda cam: fringe_maps(views[cam]["pos"], views[cam]["neg"], views[cam]["white"], sine_lut,
+                                           o.faint_snr, o.faint_sigma_px, plain_floor=o.min_modulation))
     floor = min(o.min_modulation, o.faint_min_modulation) if o.faint_snr > 0 else o.min_modulation
     clock.lap("phase")
 

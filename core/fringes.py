@@ -68,8 +68,23 @@ class FringeMaps:
     averaged: np.ndarray | None = None
 
 
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _sine_value(c_minus_a, d, two, use_lut, s_tab):
+    # sin(phi) of one pixel (two > 0): through the linearisation table of g = (white - pos) / two,
+    # resampled on a uniform grid of g in [0, 1] (an index, not a search; float32, clamped without
+    # branches: the loops stay cheap), else d / two = (pos - neg) / two; clamped to [-1, 1]
+    if use_lut:
+        g = min(max(c_minus_a / two * np.float32(s_tab.size - 1), np.float32(0.0)), np.float32(s_tab.size - 1.001))
+        i = int(g)
+        f = g - np.float32(i)
+        v = s_tab[i] + f * (s_tab[i + 1] - s_tab[i])
+    else:
+        v = d / two
+    return min(max(v, -1.0), 1.0)
+
+
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _maps_kernel(p, n, w, g_tab, s_tab, use_lut, diff, sine, mod, white):
+def _maps_kernel(p, n, w, s_tab, use_lut, diff, sine, mod, white):
     # p, n, w contiguous, of any real dtype: raw uint8 / uint16 images need no float copy first
     h, wd = p.shape
     for y in range(h):
@@ -82,19 +97,7 @@ def _maps_kernel(p, n, w, g_tab, s_tab, use_lut, diff, sine, mod, white):
             two = 2.0 * c - a - b
             diff[y, x] = d
             mod[y, x] = 0.5 * two
-            if two <= 0:
-                sine[y, x] = 0.0
-                continue
-            if use_lut:
-                # tables resampled on a uniform grid of g in [0, 1]: an index, not a search (float32,
-                # clamped without branches: the loop stays cheap)
-                g = min(max((c - a) / two * np.float32(g_tab.size - 1), np.float32(0.0)), np.float32(g_tab.size - 1.001))
-                i = int(g)
-                f = g - np.float32(i)
-                v = s_tab[i] + f * (s_tab[i + 1] - s_tab[i])
-            else:
-                v = d / two
-            sine[y, x] = min(max(v, -1.0), 1.0)
+            sine[y, x] = _sine_value(c - a, d, two, use_lut, s_tab) if two > 0 else 0.0
 
 
 def fringe_maps(pos: np.ndarray, neg: np.ndarray, white: np.ndarray,
@@ -106,8 +109,9 @@ def fringe_maps(pos: np.ndarray, neg: np.ndarray, white: np.ndarray,
     sine_lut : optional tables from :func:`sine_lut_from_response` (gamma linearisation).
     faint_snr, faint_sigma_px : where the fringes are faint, average them along the fringes (see
         :func:`average_faint_fringes`); 0 leaves every pixel alone.
-    plain_floor : with averaging, a pixel left alone whose ``Ia`` is under this gets ``Ia = 0``: the
-        averaged ones may decode below the floor that pixels decoded alone need.
+    plain_floor : with averaging, a pixel left alone whose ``Ia`` is under this gets ``Ia = 0`` (whether
+        or not any pixel was faint): the averaged ones may decode below the floor that pixels decoded
+        alone need.
     """
     # single-channel images go to the kernel as they are (it converts each pixel as gray() would);
     # a strided view is copied first: the kernel is several times slower on one
@@ -119,13 +123,15 @@ def fringe_maps(pos: np.ndarray, neg: np.ndarray, white: np.ndarray,
     sine = np.empty(p.shape, np.float32)
     mod = np.empty(p.shape, np.float32)
     wf = np.empty(p.shape, np.float32)
-    tables = _sine_tables(sine_lut)
-    g_tab, s_tab = tables if tables is not None else (np.zeros(2, np.float32), np.zeros(2, np.float32))
-    _maps_kernel(p, n, w, g_tab, s_tab, tables is not None, diff, sine, mod, wf)
+    s_tab = _sine_table(sine_lut)
+    _maps_kernel(p, n, w, s_tab, sine_lut is not None, diff, sine, mod, wf)
     fm = FringeMaps(diff=diff, sine=sine, modulation=mod, white=wf)
     if faint_snr > 0:
         # the maps are this call's own: averaged in place
-        fm = _average_faint(fm, faint_snr, faint_sigma_px, None, tables, in_place=True, floor=plain_floor)
+        fm = _average_faint(fm, faint_snr, faint_sigma_px, None, s_tab, sine_lut is not None, in_place=True,
+                            floor=plain_floor)
+        if fm.averaged is None and plain_floor > 0:
+            fm.modulation[fm.modulation < plain_floor] = 0.0  # nothing was faint: every pixel is left alone
     return fm
 
 
@@ -159,8 +165,7 @@ def diff_noise(fm: FringeMaps, faint: tuple[float, float] = (0.01, 0.1), local: 
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _steered_kernel(sig, jxx, jxy, faint, hy0, hx0, y0, x0, taps, use_lut, g_tab, s_tab, floor, diff, sine, mod,
-                    averaged):
+def _steered_kernel(sig, jxx, jxy, faint, hy0, hx0, y0, x0, taps, use_lut, s_tab, floor, diff, sine, mod, averaged):
     # Every pixel of the full image: averaged[y, x] from the half-resolution ``faint`` (its box at
     # (hy0, hx0)); a faint one gets the weighted averages of the two interleaved signals sig (diff,
     # Ia; its box at (y0, x0)) along the fringe, tap t (weight taps[t]) at row y + t - r and column
@@ -170,7 +175,6 @@ def _steered_kernel(sig, jxx, jxy, faint, hy0, hx0, y0, x0, taps, use_lut, g_tab
     h, w = diff.shape
     bh, bw = sig.shape[0], sig.shape[1]
     r = (taps.size - 1) // 2
-    nt = g_tab.size
     for y in range(h):
         for x in range(w):
             qy, qx = y // 2 - hy0, x // 2 - hx0
@@ -207,17 +211,9 @@ def _steered_kernel(sig, jxx, jxy, faint, hy0, hx0, y0, x0, taps, use_lut, g_tab
             mv = a1 / wt
             diff[y, x] = dv
             mod[y, x] = mv
-            if mv <= 0:
-                sine[y, x] = 0.0
-            elif use_lut:
-                # the maps kernel's g = (white - pos) / (2 white - pos - neg) is 1/2 - diff / (4 Ia)
-                gq = min(max((np.float32(0.5) - dv / (np.float32(4.0) * mv)) * np.float32(nt - 1), np.float32(0.0)),
-                         np.float32(nt - 1.001))
-                i = int(gq)
-                fr = gq - np.float32(i)
-                sine[y, x] = min(max(s_tab[i] + fr * (s_tab[i + 1] - s_tab[i]), -1.0), 1.0)
-            else:
-                sine[y, x] = min(max(dv / (np.float32(2.0) * mv), -1.0), 1.0)
+            # as the maps kernel computes it: 2 white - pos - neg = 2 Ia, white - pos = Ia - diff / 2
+            sine[y, x] = _sine_value(mv - np.float32(0.5) * dv, dv, np.float32(2.0) * mv, use_lut, s_tab) \
+                if mv > 0 else 0.0
 
 
 def average_faint_fringes(fm: FringeMaps, snr: float = 7.5, sigma_px: tuple[float, float] = (2.0, 0.7),
@@ -236,20 +232,19 @@ def average_faint_fringes(fm: FringeMaps, snr: float = 7.5, sigma_px: tuple[floa
     (no modulation over 25x25) are left alone.  Returns the new maps with their ``averaged`` mask
     (``fm`` itself where nothing is faint).
     """
-    return _average_faint(fm, snr, sigma_px, noise, _sine_tables(sine_lut), in_place=False)
+    return _average_faint(fm, snr, sigma_px, noise, _sine_table(sine_lut), sine_lut is not None, in_place=False)
 
 
-def _sine_tables(sine_lut: tuple[np.ndarray, np.ndarray] | None) -> tuple[np.ndarray, np.ndarray] | None:
-    # the linearisation tables on a uniform grid of g in [0, 1], as the maps kernel takes them
+def _sine_table(sine_lut: tuple[np.ndarray, np.ndarray] | None) -> np.ndarray:
+    # sin(phi) on a uniform grid of g in [0, 1], as the kernels take it (two unused zeros without one)
     if sine_lut is None:
-        return None
+        return np.zeros(2, np.float32)
     grid = np.linspace(0.0, 1.0, 8193)
-    s_tab = np.interp(grid, np.asarray(sine_lut[0], np.float64), np.asarray(sine_lut[1], np.float64))
-    return grid.astype(np.float32), s_tab.astype(np.float32)
+    return np.interp(grid, np.asarray(sine_lut[0], np.float64), np.asarray(sine_lut[1], np.float64)).astype(np.float32)
 
 
 def _average_faint(fm: FringeMaps, snr: float, sigma_px: tuple[float, float], noise: float | None,
-                   tables: tuple[np.ndarray, np.ndarray] | None, in_place: bool, floor: float = 0.0) -> FringeMaps:
+                   s_tab: np.ndarray, use_lut: bool, in_place: bool, floor: float = 0.0) -> FringeMaps:
     # floor : pixels left alone under it get Ia = 0 (see fringe_maps)
     local = _local_modulation(fm)
     noise = diff_noise(fm, local=local) if noise is None else float(noise)
@@ -290,10 +285,9 @@ def _average_faint(fm: FringeMaps, snr: float, sigma_px: tuple[float, float], no
     taps = np.exp(-0.5 * (np.arange(-r, r + 1) / sy) ** 2).astype(np.float32)
     diff, sine, mod = (fm.diff, fm.sine, fm.modulation) if in_place else (fm.diff.copy(), fm.sine.copy(),
                                                                           fm.modulation.copy())
-    g_tab, s_tab = tables if tables is not None else (np.zeros(2, np.float32), np.zeros(2, np.float32))
     averaged = np.empty((h, w), np.bool_)
     _steered_kernel(sig, jxx, jxy, np.ascontiguousarray(faint_half[hy0:hy1, hx0:hx1]), hy0, hx0, y0, x0, taps,
-                    tables is not None, g_tab, s_tab, np.float32(floor), diff, sine, mod, averaged)
+                    use_lut, s_tab, np.float32(floor), diff, sine, mod, averaged)
     return FringeMaps(diff=diff, sine=sine, modulation=mod, white=fm.white, averaged=averaged)
 
 
