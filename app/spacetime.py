@@ -527,12 +527,10 @@ class TemporalFuser:
         seen = np.zeros(len(moved), bool)
         agree = np.zeros(len(moved), bool)
         for cam, c in cams.items():
-            u0, v0 = c["box"][:2]
-            uv = project_rays(c["H"], moved, self.centres[cam])
-            refv, slope = sample_maps(c["ref"], uv[:, 0] - u0, uv[:, 1] - v0)
+            _, refv, slope, rng_ = self._on_reference(cam, c, moved)
             ok = np.isfinite(refv)
             tol = max(opt.carry_agree_mm, opt.gate_sigmas * report.noise_mm[cam])
-            resid = np.linalg.norm(moved - self.centres[cam], axis=1) - refv
+            resid = rng_ - refv
             tol = tol + 0.5 * slope
             # far behind the newest surface the point is hidden from this camera (not a disagreement)
             seen |= ok & (resid <= tol + opt.carry_hidden_mm)
@@ -561,10 +559,7 @@ class TemporalFuser:
         p, colors, source = p[ok], colors[ok], source[ok]
         keep = np.ones(len(p), bool)
         for cam, c in cams.items():
-            u0, v0 = c["box"][:2]
-            uv = project_rays(c["H"], p, self.centres[cam])
-            refv, slope = sample_maps(c["ref"], uv[:, 0] - u0, uv[:, 1] - v0)
-            rng_ = np.linalg.norm(p - self.centres[cam].astype(np.float32), axis=1)
+            uv, refv, slope, rng_ = self._on_reference(cam, c, p)
             # hidden behind the newest surface (by more than the gate): the newest camera cannot have it
             keep &= ~(np.isfinite(refv) & (rng_ < refv + c["gate"] + 0.5 * slope))
             if cam in hr:
@@ -702,16 +697,23 @@ class TemporalFuser:
             return reg_field
         return refit_field(reg_field, np.concatenate(src), np.concatenate(dst), prior=opt.flow_prior)
 
+    def _on_reference(self, cam: str, c: dict, points: np.ndarray):
+        """Where (N, 3) ``points`` land on camera ``cam``'s newest reference range map ``c["ref"]``: their
+        grid coordinates (u, v), the reference range there and its slope (``sample_maps``), and their own
+        range from the camera (in the points' float precision)."""
+        u0, v0 = c["box"][:2]
+        uv = project_rays(c["H"], points, self.centres[cam])
+        refv, slope = sample_maps(c["ref"], uv[:, 0] - u0, uv[:, 1] - v0)
+        rng_ = np.linalg.norm(points - self.centres[cam].astype(points.dtype), axis=1)
+        return uv, refv, slope, rng_
+
     def _agreement(self, points: np.ndarray, cams: dict) -> float:
         """Share of ``points`` that land on a camera's reference and agree with it within its gate."""
         agree = np.zeros(len(points), bool)
         seen = np.zeros(len(points), bool)
         for cam, c in cams.items():
-            u0, v0 = c["box"][:2]
-            uv = project_rays(c["H"], points, self.centres[cam])
-            refv, slope = sample_maps(c["ref"], uv[:, 0] - u0, uv[:, 1] - v0)
+            _, refv, slope, rng_ = self._on_reference(cam, c, points)
             ok = np.isfinite(refv)
-            rng_ = np.linalg.norm(points - self.centres[cam], axis=1)
             seen |= ok
             agree |= ok & (np.abs(rng_ - refv) <= 2.0 * c["gate"] + 0.5 * slope)
         if not seen.any():
