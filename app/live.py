@@ -269,10 +269,10 @@ def default_reconstruct():
 def _warm_up(rig, fuser=None) -> None:
     """Compile (or load from the disk cache) the reconstruction's kernels, and the fuser's, on a
     synthetic frame: the first real frame then costs what every frame costs."""
-    from fringescan.reconstruction import reconstruct_frame, warm_up_frame, warm_up_single_view
+    from fringescan.reconstruction import reconstruct_frame, warm_up_frame, warm_up_kernels
 
     result = reconstruct_frame(rig, warm_up_frame(rig))
-    warm_up_single_view()
+    warm_up_kernels()
     if fuser is not None:
         fuser.push(result)
         fuser.push(result)

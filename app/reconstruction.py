@@ -609,10 +609,12 @@ def warm_up_frame(rig: Rig, channels: int = 1, dtype=np.uint8) -> StereoFrame:
 
 
 
-def warm_up_single_view() -> None:
-    """Compile (or load from the disk cache) the projector-pencil kernels on a tiny exact scene: a
-    frontal wall under a pinhole projector.  ``warm_up_frame``'s plane fits no pencil (a plane's
-    fringe curves are straight lines), so those kernels would otherwise compile on the first frame."""
+def warm_up_kernels() -> None:
+    """Compile (or load from the disk cache) the kernels ``warm_up_frame`` may not reach, so that the
+    first real frames do not compile them: the projector-pencil ones on a tiny exact scene (a frontal
+    wall under a pinhole projector; the plane fits no pencil, its fringe curves are straight lines),
+    and the faint-fringe gates (at a low resolution the strip's averaged pixels may all be dropped
+    before them)."""
     from .core.dense import HalfPeriodPhase
 
     model = ProjectorModel(direction=np.array([0.0, 1.0, 0.0]), point=np.array([-120.0, 0.0, 0.0]),
@@ -635,6 +637,10 @@ def warm_up_single_view() -> None:
     only = np.zeros((2, 400), bool)
     unoccluded(disp, only, disp, -1.0, 0.5)
     right_only_pixels(only, disp, only)
+    d = np.full((4, 4), 30.0)
+    faint = np.zeros((4, 4), bool)
+    faint[:, 2:] = True
+    attached(d, faint)
 
 
 class ScanReconstructor:

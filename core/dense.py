@@ -658,7 +658,9 @@ def smooth_disparity(disparity: np.ndarray, weight: np.ndarray, radius_px: tuple
     ry, rx = int(radius_px[0]), int(radius_px[1])
     if ry == 0 and rx == 0:
         return disparity.copy()
-    d = np.asarray(disparity, np.float64)
+    # contiguous copies of crop views: the kernels then compile once for every caller (a view has
+    # another layout, and a first frame with one would compile them again mid-scan)
+    d = np.ascontiguousarray(disparity, np.float64)
     valid = np.isfinite(d)
     out = np.full(d.shape, np.nan)
     if not valid.any():
@@ -672,7 +674,7 @@ def smooth_disparity(disparity: np.ndarray, weight: np.ndarray, radius_px: tuple
         jump[:, :-1] |= dx
         jump[1:, :] |= dy
         jump[:-1, :] |= dy
-        return _smooth_unweighted(d, valid, jump, np.asarray(weight, np.float64), ry, rx, edge_px, order)
+        return _smooth_unweighted(d, valid, jump, np.ascontiguousarray(weight, np.float64), ry, rx, edge_px, order)
     # the fit is linear and holds a constant term: fitting d - c0 and adding c0 back is exact, and
     # keeps the float32 moments' magnitudes small; coordinates scaled to [-1, 1] keep the normal
     # equations well conditioned, so float32 correlations (twice as fast) lose no precision
@@ -682,7 +684,7 @@ def smooth_disparity(disparity: np.ndarray, weight: np.ndarray, radius_px: tuple
     r0 = max(ry, 6)
     qp = np.zeros((d.shape[0] + 2 * r0, d.shape[1]), np.float32)
     qvp = np.zeros_like(qp)
-    wt32 = np.asarray(weight, np.float32)
+    wt32 = np.ascontiguousarray(weight, np.float32)
     _prep_kernel(d, wt32, float(edge_px), c0, jump, qp[r0:r0 + d.shape[0]], qvp[r0:r0 + d.shape[0]])
     sx, sy = 1.0 / max(rx, 1), 1.0 / max(ry, 1)
     exps = _EXPS[:3] if order == 1 else _EXPS
