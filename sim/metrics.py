@@ -297,3 +297,42 @@ def window_seen_truth_points(truth, index: int, window: int, depth_tol_mm: float
             raise ValueError(f"truth meshes of frames {j} and {index} differ in vertex count: no correspondences")
         seen |= seen_vertices(truth, j, depth_tol_mm)
     return v[seen]
+
+
+def window_hidden_share(truth, index: int, window: int, depth_tol_mm: float = 1.0) -> float:
+    """Share of the window's seen surface (see :func:`window_seen_truth_points`) that neither camera
+    sees in frame ``index``: what only the earlier frames of the window can give."""
+    v, _ = truth.mesh(index)
+    now = seen_vertices(truth, index, depth_tol_mm)
+    win = now.copy()
+    for j in range(max(0, index - window + 1), index):
+        win |= seen_vertices(truth, j, depth_tol_mm)
+    return float(np.count_nonzero(win & ~now)) / max(int(np.count_nonzero(win)), 1)
+
+
+def moved_by_true_motion(truth, points: np.ndarray, source: int, index: int) -> np.ndarray:
+    """``points`` reconstructed in frame ``source``, moved into frame ``index`` by the true motion
+    (each point by the displacement of its nearest truth-mesh vertex: the vertices correspond)."""
+    vs, _ = truth.mesh(source)
+    vi, _ = truth.mesh(index)
+    if vs.shape != vi.shape:
+        raise ValueError(f"truth meshes of frames {source} and {index} differ in vertex count: no correspondences")
+    p = np.asarray(points, np.float64)
+    if len(p) == 0:
+        return p.reshape(0, 3)
+    _, nearest = cKDTree(vs).query(p)
+    return p + (vi[nearest] - vs[nearest])
+
+
+def window_completeness_bound(truth, clouds: dict[int, np.ndarray], index: int, window: int,
+                              radius_mm: float = 1.0) -> float:
+    """Completeness of the window's seen surface that the window's spatial clouds reach when each
+    is moved by the *true* motion: the most a space-time fusion of those clouds can cover.
+
+    clouds : {frame: (N, 3) spatial cloud of that frame}, the frames ``index - window + 1 .. index``
+    that exist among them.
+    """
+    frames = [j for j in range(max(0, index - window + 1), index + 1) if j in clouds]
+    moved = [moved_by_true_motion(truth, clouds[j], j, index) for j in frames]
+    pts = np.concatenate(moved) if moved else np.zeros((0, 3))
+    return completeness(pts, window_seen_truth_points(truth, index, window), radius_mm)

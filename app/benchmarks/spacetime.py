@@ -46,6 +46,8 @@ def _simulated(args: argparse.Namespace, scene: str) -> None:
             completeness,
             score_against_truth,
             visible_lit_truth_points,
+            window_completeness_bound,
+            window_hidden_share,
             window_seen_truth_points,
         )
         from fringescan.sim.truth import Truth
@@ -65,6 +67,7 @@ def _simulated(args: argparse.Namespace, scene: str) -> None:
         truth = Truth(f"{tmp}/truth")
         fuser = TemporalFuser(reader.rig, window=3)
         prev_pts = None
+        spatial_clouds: dict[int, np.ndarray] = {}
         for frame in reader:
             res = reconstruct_frame(reader.rig, frame)
             t0 = time.perf_counter()
@@ -85,6 +88,14 @@ def _simulated(args: argparse.Namespace, scene: str) -> None:
                     f"of the surface both cameras see now {100 * completeness(res.cloud.points, surf):.1f}% -> "
                     f"{100 * completeness(out.points, surf):.1f}%, of the surface seen by a camera in the window "
                     f"{100 * completeness(res.cloud.points, seen):.1f}% -> {100 * completeness(out.points, seen):.1f}%")
+            # what the window can give at best: the share of its surface hidden from both cameras now,
+            # and the completeness of the window's spatial clouds moved by the true motion
+            spatial_clouds = {j: c for j, c in spatial_clouds.items() if j > i - fuser.window}
+            spatial_clouds[i] = res.cloud.points
+            if i > 0:
+                bound = window_completeness_bound(truth, spatial_clouds, i, fuser.window)
+                line += (f" (hidden from both cameras now: {100 * window_hidden_share(truth, i, fuser.window):.1f}% of it; "
+                         f"the window's spatial clouds moved by the true motion reach {100 * bound:.1f}%)")
             if rep.registration is not None and prev_pts is not None:
                 v0, _ = truth.mesh(i - 1)
                 v1, _ = truth.mesh(i)
