@@ -62,6 +62,8 @@ class MatchOptions:
     disparity_range_px : (min, max) allowed ``x_left - x_right`` in rectified pixels.
     order_correction : re-decide each region's fringe order from the texture of the whole region
         (:func:`correct_fringe_order`).  order_z_threshold : standard errors its evidence must reach.
+    edge_slides : unmatch regions that slid whole periods against the edge of the right view
+        (:func:`unmatch_edge_slides`).
     grow_passes : extra passes that match what is left unmatched to the right crossing its matched
         neighbours along the fringe curve (within ``grow_rows_radius`` rows) predict, so steep bumps
         (a nose) that the long-curve prior of the row matcher misses are not lost.  Each pass also
@@ -78,6 +80,7 @@ class MatchOptions:
     disparity_range_px: tuple[float, float] = (-1e9, 1e9)
     order_correction: bool = True
     order_z_threshold: float = 4.0
+    edge_slides: bool = True
     grow_passes: int = 6
     grow_rows_radius: int = 6
     grow_tol_widths: float = 0.3
@@ -923,6 +926,8 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
         m2, _ = correct_fringe_order(left, right, m2, white_left, white_right, labels,
                                      disparity_range_px=o.disparity_range_px, z_threshold=o.order_z_threshold,
                                      widths=feats[0], curve_order=order, map_rows=map_rows, samples=samples)
+    if o.edge_slides:
+        m2, _ = unmatch_edge_slides(left, right, m2, labels, feats[0], view_columns(white_right), curve_order=order)
     prior2 = disparity_prior(left, right, m2, labels, cols_radius_widths=0.75, widths=feats[0], need=m2 >= 0,
                              curve_order=curves, map_rows=map_rows)
     ok = m2 >= 0
@@ -1107,6 +1112,86 @@ def match_regions(left: Crossings, right: Crossings, match: np.ndarray, labels: 
     return _regions_kernel(np.asarray(match, np.int64), rows, np.asarray(labels, np.int64), disp, hw,
                            float(max_jump_widths), np.asarray(order, np.int64))
 
+
+def view_columns(image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(first, last) (H,) float64: the columns of each row of a rectified image that hold the camera's
+    view (non-zero: rectification leaves what no raw pixel reaches at 0); (inf, -inf) for an empty row."""
+    seen = np.asarray(image) > 0
+    if seen.ndim == 3:
+        seen = seen.any(axis=2)
+    w = seen.shape[1]
+    anyr = seen.any(axis=1)
+    first = np.where(anyr, np.argmax(seen, axis=1), np.inf).astype(np.float64)
+    last = np.where(anyr, w - 1 - np.argmax(seen[:, ::-1], axis=1), -np.inf).astype(np.float64)
+    return first, last
+
+
+def unmatch_edge_slides(left: Crossings, right: Crossings, match: np.ndarray, labels: np.ndarray,
+                        widths: np.ndarray, right_view: tuple[np.ndarray, np.ndarray],
+                        curve_order: np.ndarray | None = None, tol_periods: float = 0.25,
+                        min_share: float = 0.6, max_passes: int = 4) -> tuple[np.ndarray, int]:
+    """Unmatch the regions of matches that slid a whole number of fringe periods against the edge of
+    the right view.  Left change-overs whose partners lie beyond that edge (the cameras toed in past
+    their convergence, a wall filling the view) have no partner; a row matcher would rather pair them,
+    periods off, with the last right change-overs than leave them all unmatched.  Such a region meets
+    its row neighbour region with a disparity jump of k whole periods, and moved back by those k
+    periods (continuing the neighbour's disparity) its partners land outside the right view.  A real
+    depth edge jumps by a whole number of periods only by chance, and its nearer side, moved back,
+    stays mostly in view.
+
+    widths : (N_left,) local half-periods, px.  right_view : per-row (first, last) column of the right
+        view (:func:`view_columns`).  min_share : share of a region's partners that must land outside.
+    Returns (match with those regions unmatched, number of crossings unmatched).
+    """
+    match = np.asarray(match, np.int64).copy()
+    dropped = 0
+    # slid regions can lie side by side, each a few periods off the next: once one is unmatched, its
+    # neighbours meet the region beyond it, with the summed jump
+    for _ in range(max_passes):
+        match, n = _unmatch_edge_slides_once(left, right, match, labels, widths, right_view, curve_order,
+                                             tol_periods, min_share)
+        dropped += n
+        if n == 0:
+            break
+    return match, dropped
+
+
+def _unmatch_edge_slides_once(left, right, match, labels, widths, right_view, curve_order, tol_periods, min_share):
+    reg = match_regions(left, right, match, labels, widths, curve_order=curve_order)
+    ok = np.flatnonzero(match >= 0)
+    if ok.size < 2:
+        return match, 0
+    rows = left.rows
+    disp = left.x - right.x[np.maximum(match, 0)]
+    a, b = ok[:-1], ok[1:]
+    edge = (rows[a] == rows[b]) & (reg[a] != reg[b]) & (reg[a] >= 0) & (reg[b] >= 0)
+    a, b = a[edge], b[edge]
+    if a.size == 0:
+        return match, 0
+    jump = disp[b] - disp[a]  # of b's region against a's
+    k = jump / (2.0 * np.maximum(np.asarray(widths, np.float64)[b], 1.0))
+    # the local half-period is known to a few percent: over many periods the test loosens with k
+    whole = (np.rint(k) != 0) & (np.abs(k - np.rint(k)) < np.maximum(tol_periods, 0.05 * np.abs(k)))
+    # each side of such a boundary, moved to continue the other side: the side further right on the
+    # row can only have slid off the right view's right edge, the side further left off its left edge
+    # (the matches keep the rows' order)
+    first, last = right_view
+    members = np.flatnonzero(reg >= 0)
+    by_reg = members[np.argsort(reg[members], kind="stable")]
+    starts = np.searchsorted(reg[by_reg], np.arange(int(reg.max()) + 2))
+    dropped = 0
+    for side_reg, shifts, beyond_right in ((reg[b][whole], jump[whole], True), (reg[a][whole], -jump[whole], False)):
+        for r in np.unique(side_reg):
+            idx = by_reg[starts[r]:starts[r + 1]]
+            if match[idx[0]] < 0:
+                continue  # dropped from the other side already
+            moved = right.x[match[idx]] + float(np.median(shifts[side_reg == r]))
+            y = rows[idx]
+            outside = moved > last[y] + 0.5 if beyond_right else moved < first[y] - 0.5
+            if np.mean(outside) >= min_share:
+                match[idx] = -1
+                dropped += idx.size
+    return match, dropped
 
 def order_samples(left: Crossings, right: Crossings, white_left: np.ndarray, white_right: np.ndarray,
                   map_rows: MapRows | None = None) -> tuple[np.ndarray, np.ndarray]:
