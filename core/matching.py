@@ -1179,9 +1179,26 @@ def _unmatch_edge_slides_once(left, right, match, labels, widths, right_view, cu
     members = np.flatnonzero(reg >= 0)
     by_reg = members[np.argsort(reg[members], kind="stable")]
     starts = np.searchsorted(reg[by_reg], np.arange(int(reg.max()) + 2))
+    # each region's partners' extent: a region that even moved by its largest shift stays inside the
+    # narrowest of its rows of the view cannot pass (most regions; the test below loops over the rest)
+    nonempty = starts[:-1] < starts[1:]
+    x_hi, x_lo, view_hi, view_lo = (np.full(starts.size - 1, v) for v in (-np.inf, np.inf, np.inf, -np.inf))
+    at = starts[:-1][nonempty]
+    xr_sorted = right.x[match[by_reg]]
+    x_hi[nonempty] = np.maximum.reduceat(xr_sorted, at)
+    x_lo[nonempty] = np.minimum.reduceat(xr_sorted, at)
+    view_hi[nonempty] = np.minimum.reduceat(last[rows[by_reg]], at)
+    view_lo[nonempty] = np.maximum.reduceat(first[rows[by_reg]], at)
     dropped = 0
     for side_reg, shifts, beyond_right in ((reg[b][whole], jump[whole], True), (reg[a][whole], -jump[whole], False)):
-        for r in np.unique(side_reg):
+        reach = np.full(starts.size - 1, -np.inf if beyond_right else np.inf)
+        if beyond_right:
+            np.maximum.at(reach, side_reg, shifts)
+            maybe = np.flatnonzero(x_hi + reach > view_hi)
+        else:
+            np.minimum.at(reach, side_reg, shifts)
+            maybe = np.flatnonzero(x_lo + reach < view_lo)
+        for r in maybe:
             idx = by_reg[starts[r]:starts[r + 1]]
             if match[idx[0]] < 0:
                 continue  # dropped from the other side already
