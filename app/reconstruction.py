@@ -23,7 +23,7 @@ from .core.dense import DenseOptions, HalfPeriodPhase, half_period_phase, match_
 from .core.fringes import Crossings, find_crossings, fringe_maps, sine_lut_from_response
 from .core.fusion import attached, fuse_maps, left_right_consistent, remove_outliers, scattered
 from .core.localize import detect_face, finite_box, keep_rows, modulation_mask, region_from
-from .core.matching import MatchOptions, match_crossings
+from .core.matching import MatchOptions, match_crossings, view_columns
 from .core.projector import (
     ProjectorModel,
     ViewGeometry,
@@ -391,7 +391,8 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
             match, row_match = match_crossings(cross["left"], cross["right"], fms["left"].white, fms["right"].white,
                                                mo, coarse_rows=o.coarse_rows,
                                                masks=(regions["left"].mask, regions["right"].mask),
-                                               with_row_matches=True, map_rows=_map_rows if nt >= 2 else None)
+                                               with_row_matches=True, map_rows=_map_rows if nt >= 2 else None,
+                                               right_view=view_columns(inner["right"]))
         finally:
             if ph_early is not None:
                 wait([ph_early])  # never leave the pool's work running behind an error

@@ -834,8 +834,8 @@ def _near_mask(x, rows, rs, seeds, widths, rr, cw, a0, a1):
 def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, white_right: np.ndarray,
                     options: MatchOptions | None = None, coarse_rows: int = 160,
                     window_widths: float = 3.0, masks: tuple[np.ndarray, np.ndarray] | None = None,
-                    with_row_matches: bool = False,
-                    map_rows: MapRows | None = None) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+                    with_row_matches: bool = False, map_rows: MapRows | None = None,
+                    right_view: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """Match change-overs in three passes, coarse rows first, then every row near what they agree on.
 
     1. Every few rows (about ``coarse_rows`` rows in all) with the full disparity range and the
@@ -849,6 +849,8 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
     matches of the row passes alone, before growing (what a fit that must not see a grown slip uses).
     map_rows : optional runner of row (or crossing) ranges, ``map_rows(fn, [(lo, hi), ...]) -> [fn(lo, hi), ...]``,
         e.g. on a caller's two threads (the kernels release the GIL); the matches are the same without it.
+    right_view : per-row (first, last) column of the right camera's view on its rectified grid
+        (:func:`view_columns` of its valid mask), for ``options.edge_slides``; default the whole width.
     """
     from .axis import link_fringe_curves
 
@@ -927,7 +929,10 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
                                      disparity_range_px=o.disparity_range_px, z_threshold=o.order_z_threshold,
                                      widths=feats[0], curve_order=order, map_rows=map_rows, samples=samples)
     if o.edge_slides:
-        m2, _ = unmatch_edge_slides(left, right, m2, labels, feats[0], view_columns(white_right), curve_order=order)
+        if right_view is None:
+            hr, wr = np.asarray(white_right).shape[:2]
+            right_view = (np.zeros(hr), np.full(hr, wr - 1.0))
+        m2, _ = unmatch_edge_slides(left, right, m2, labels, feats[0], right_view, curve_order=order)
     prior2 = disparity_prior(left, right, m2, labels, cols_radius_widths=0.75, widths=feats[0], need=m2 >= 0,
                              curve_order=curves, map_rows=map_rows)
     ok = m2 >= 0
@@ -1113,12 +1118,10 @@ def match_regions(left: Crossings, right: Crossings, match: np.ndarray, labels: 
                            float(max_jump_widths), np.asarray(order, np.int64))
 
 
-def view_columns(image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(first, last) (H,) float64: the columns of each row of a rectified image that hold the camera's
-    view (non-zero: rectification leaves what no raw pixel reaches at 0); (inf, -inf) for an empty row."""
-    seen = np.asarray(image) > 0
-    if seen.ndim == 3:
-        seen = seen.any(axis=2)
+def view_columns(view: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(first, last) (H,) float64: the first and last column of each row of a (H, W) bool mask of the
+    pixels a camera sees on its rectified grid (those a raw pixel maps to); (inf, -inf) for an empty row."""
+    seen = np.asarray(view, bool)
     w = seen.shape[1]
     anyr = seen.any(axis=1)
     first = np.where(anyr, np.argmax(seen, axis=1), np.inf).astype(np.float64)
@@ -1209,6 +1212,7 @@ def _unmatch_edge_slides_once(left, right, match, labels, widths, right_view, cu
                 match[idx] = -1
                 dropped += idx.size
     return match, dropped
+
 
 def order_samples(left: Crossings, right: Crossings, white_left: np.ndarray, white_right: np.ndarray,
                   map_rows: MapRows | None = None) -> tuple[np.ndarray, np.ndarray]:
