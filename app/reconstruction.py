@@ -174,7 +174,8 @@ def _pool() -> ThreadPoolExecutor:
             _POOL = ThreadPoolExecutor(2, thread_name_prefix="fringescan-view")
             _POOL_PID = os.getpid()
             # the views already run side by side: OpenCV's own threads on top of both oversubscribe
-            # the cores (2 cores, head at 1600x1200: 585 -> 508 ms wall, 942 -> 853 ms CPU a frame)
+            # the cores (2 cores, head at 1600x1200, interleaved runs: 590 -> 554 ms wall, 928 -> 898 ms
+            # CPU a frame, medians)
             cv2.setNumThreads(max(1, (os.cpu_count() or 2) // 2))
         return _POOL
 
