@@ -136,22 +136,24 @@ class FrameResult:
         return len(self.cloud) / max(1, len(self.sparse))
 
 
-_RECT_CACHE: list[tuple[Rig, Rectification, dict[str, np.ndarray]]] = []
+_RECT_CACHE: list[tuple[Rig, Rectification, dict[str, np.ndarray], tuple[np.ndarray, np.ndarray]]] = []
 _RECT_LOCK = threading.Lock()
 
 
-def _rectification_entry(rig: Rig) -> tuple[Rectification, dict[str, np.ndarray]]:
+def _rectification_entry(rig: Rig) -> tuple[Rectification, dict[str, np.ndarray], tuple[np.ndarray, np.ndarray]]:
     with _RECT_LOCK:
-        for r, rect, inner in _RECT_CACHE:
+        for r, rect, inner, right_view in _RECT_CACHE:
             if r is rig:
-                return rect, inner
+                return rect, inner, right_view
     rect = compute_rectification(rig)
-    # each view's decodable pixels: fixed for the rig, so eroded once here rather than every frame
+    # each view's decodable pixels, and the right view's columns per row: fixed for the rig, so
+    # found once here rather than every frame
     inner = {cam: _inner(rectified_valid(rect, cam, getattr(rig, cam).size)) for cam in ("left", "right")}
+    right_view = view_columns(inner["right"])
     with _RECT_LOCK:
-        _RECT_CACHE.append((rig, rect, inner))
+        _RECT_CACHE.append((rig, rect, inner, right_view))
         del _RECT_CACHE[:-4]
-    return rect, inner
+    return rect, inner, right_view
 
 
 def rectification_for(rig: Rig) -> Rectification:
@@ -280,7 +282,7 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
                              f"rig.json says {want[0]}x{want[1]}")
     clock = _Clock()
     warnings: list[str] = []
-    rect, inner = _rectification_entry(rig)
+    rect, inner, right_view = _rectification_entry(rig)
     clock.lap("rectify_setup")
     nt = o.threads
 
@@ -393,7 +395,7 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
                                                mo, coarse_rows=o.coarse_rows,
                                                masks=(regions["left"].mask, regions["right"].mask),
                                                with_row_matches=True, map_rows=_map_rows if nt >= 2 else None,
-                                               right_view=view_columns(inner["right"]))
+                                               right_view=right_view)
         finally:
             if ph_early is not None:
                 wait([ph_early])  # never leave the pool's work running behind an error

@@ -1165,7 +1165,7 @@ def _unmatch_edge_slides_once(left, right, match, labels, widths, right_view, cu
     if ok.size < 2:
         return match, 0
     rows = left.rows
-    disp = left.x - right.x[np.maximum(match, 0)]
+    disp = _disparities(left.x, right.x, match)
     a, b = ok[:-1], ok[1:]
     edge = (rows[a] == rows[b]) & (reg[a] != reg[b]) & (reg[a] >= 0) & (reg[b] >= 0)
     a, b = a[edge], b[edge]

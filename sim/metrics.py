@@ -289,24 +289,27 @@ def window_seen_truth_points(truth, index: int, window: int, depth_tol_mm: float
     at least one camera saw, lit, in any of the last ``window`` frames: what a space-time fusion over
     that window can complete (a region one view lost this frame was seen before).  The mesh's vertices
     are the true correspondences between frames."""
+    v, _, win = _window_seen(truth, index, window, depth_tol_mm)
+    return v[win]
+
+
+def _window_seen(truth, index: int, window: int, depth_tol_mm: float):
+    """(frame ``index``'s vertices, seen by a camera in that frame, seen in any frame of the window)."""
     v, _ = truth.mesh(index)
-    seen = np.zeros(len(v), bool)
-    for j in range(max(0, index - window + 1), index + 1):
+    now = seen_vertices(truth, index, depth_tol_mm)
+    win = now.copy()
+    for j in range(max(0, index - window + 1), index):
         vj, _ = truth.mesh(j)
         if vj.shape != v.shape:
             raise ValueError(f"truth meshes of frames {j} and {index} differ in vertex count: no correspondences")
-        seen |= seen_vertices(truth, j, depth_tol_mm)
-    return v[seen]
+        win |= seen_vertices(truth, j, depth_tol_mm)
+    return v, now, win
 
 
 def window_hidden_share(truth, index: int, window: int, depth_tol_mm: float = 1.0) -> float:
     """Share of the window's seen surface (see :func:`window_seen_truth_points`) that neither camera
     sees in frame ``index``: what only the earlier frames of the window can give."""
-    v, _ = truth.mesh(index)
-    now = seen_vertices(truth, index, depth_tol_mm)
-    win = now.copy()
-    for j in range(max(0, index - window + 1), index):
-        win |= seen_vertices(truth, j, depth_tol_mm)
+    _, now, win = _window_seen(truth, index, window, depth_tol_mm)
     return float(np.count_nonzero(win & ~now)) / max(int(np.count_nonzero(win)), 1)
 
 
@@ -325,14 +328,15 @@ def moved_by_true_motion(truth, points: np.ndarray, source: int, index: int) -> 
 
 
 def window_completeness_bound(truth, clouds: dict[int, np.ndarray], index: int, window: int,
-                              radius_mm: float = 1.0) -> float:
+                              radius_mm: float = 1.0, seen: np.ndarray | None = None) -> float:
     """Completeness of the window's seen surface that the window's spatial clouds reach when each
     is moved by the *true* motion: the most a space-time fusion of those clouds can cover.
 
     clouds : {frame: (N, 3) spatial cloud of that frame}, the frames ``index - window + 1 .. index``
-    that exist among them.
+    that exist among them.  seen : :func:`window_seen_truth_points` of this frame and window, if the
+    caller has it.
     """
     frames = [j for j in range(max(0, index - window + 1), index + 1) if j in clouds]
     moved = [moved_by_true_motion(truth, clouds[j], j, index) for j in frames]
     pts = np.concatenate(moved) if moved else np.zeros((0, 3))
-    return completeness(pts, window_seen_truth_points(truth, index, window), radius_mm)
+    return completeness(pts, window_seen_truth_points(truth, index, window) if seen is None else seen, radius_mm)

@@ -93,7 +93,7 @@ def _simulated(args: argparse.Namespace, scene: str) -> None:
             spatial_clouds = {j: c for j, c in spatial_clouds.items() if j > i - fuser.window}
             spatial_clouds[i] = res.cloud.points
             if i > 0:
-                bound = window_completeness_bound(truth, spatial_clouds, i, fuser.window)
+                bound = window_completeness_bound(truth, spatial_clouds, i, fuser.window, seen=seen)
                 line += (f" (hidden from both cameras now: {100 * window_hidden_share(truth, i, fuser.window):.1f}% of it; "
                          f"the window's spatial clouds moved by the true motion reach {100 * bound:.1f}%)")
             if rep.registration is not None and prev_pts is not None:
