@@ -34,8 +34,8 @@ from .core.cpd import CPDOptions, CPDResult, DisplacementField, ransac_rigid, re
 from .core.records import DenseMaps, PointCloud
 from .core.rig import Rig
 from .core.superres import SuperResOptions, super_resolve
-from .core.temporal import (fit_ray_homography, nanmedian_filter, nearest_corner_gap, normal_map, project_rays,
-                            sample_maps, texture_flow)
+from .core.temporal import (between_samples, fit_ray_homography, nanmedian_filter, nearest_corner_gap, normal_map,
+                            project_rays, sample_maps, texture_flow)
 
 CAMERAS = ("left", "right")
 
@@ -94,6 +94,10 @@ class TemporalOptions:
     carry_voxel_mm, carry_min_samples : carried samples are merged per voxel (mean position and colour);
         a voxel with fewer samples than this in the 3 x 3 x 3 voxels around it is dropped (isolated samples).
     carry_stride : the support and consistency tests are evaluated on every n-th pixel of a stored map.
+    reach_hr_px : an HR pixel farther than this (HR pixels) beyond the samples around it is not returned: it is
+        extrapolated, and at a grazing face border steeply (on the static head the HR pixels half a camera
+        pixel out had 0.22 mm RMS, the border samples 0.14).  0.5 keeps the HR pixel nearest to a border
+        sample beyond it (1/6 camera px out on the 1.5x grid: the border's coverage) and drops those farther.
     cpd, superres : options of the two stages.
     """
 
@@ -129,6 +133,7 @@ class TemporalOptions:
     carry_voxel_mm: float = 0.8
     carry_min_samples: int = 3
     carry_stride: int = 3
+    reach_hr_px: float = 0.5
     # 1000 points query the k-d tree faster on one thread than the threads take to start
     cpd: CPDOptions = field(default_factory=lambda: CPDOptions(workers=1))
     superres: SuperResOptions = field(default_factory=SuperResOptions)
@@ -144,6 +149,8 @@ class TemporalOptions:
             raise ValueError(f"TemporalOptions.warp_stride must be an integer >= 1, got {self.warp_stride}")
         if len(self.started_iterations) != 2 or min(self.started_iterations) < 0:
             raise ValueError(f"TemporalOptions.started_iterations must be two counts >= 0, got {self.started_iterations}")
+        if not 0 <= self.reach_hr_px <= 1:
+            raise ValueError(f"TemporalOptions.reach_hr_px must be in [0, 1], got {self.reach_hr_px}")
         if int(self.carry_stride) != self.carry_stride or self.carry_stride < 1:
             raise ValueError(f"TemporalOptions.carry_stride must be an integer >= 1, got {self.carry_stride}")
         if not (self.carry_support_mm > 0 and self.carry_check_mm > 0 and self.carry_voxel_mm > 0):
@@ -468,6 +475,9 @@ class TemporalFuser:
             span, _ = sample_maps(c["ref_span"], gu - u0, gv - v0)
             per_px = np.nan_to_num(span, nan=0.0) / (2 * opt.fill_margin_px + 1)
             flying = nearest > c["gate"] + 1.5 * per_px
+            # the splat and the prior reach half a camera pixel past the outermost samples: what they extrapolate
+            # there, at a grazing face border, is the worst of the cloud (see ``reach_px``)
+            flying |= ~between_samples(uv[fin], box, gu, gv, min(opt.reach_hr_px / sr.scale, 0.5))
             valid[iv[flying], ju[flying]] = False
             keep_hr = ~flying
             iv, ju, gu, gv, rng_hr = iv[keep_hr], ju[keep_hr], gu[keep_hr], gv[keep_hr], rng_hr[keep_hr]

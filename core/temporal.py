@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 
+import cv2
 import numpy as np
 from numba import njit, prange
 
@@ -76,6 +77,34 @@ def project_rays(H: np.ndarray, points: np.ndarray, centre: np.ndarray) -> np.nd
         uv = h[:, :2] / h[:, 2:3]
     uv[h[:, 2] <= 0] = np.nan
     return uv
+
+
+def between_samples(uv: np.ndarray, box: tuple[int, int, int, int], gu: np.ndarray, gv: np.ndarray,
+                    reach_px: float = 0.0) -> np.ndarray:
+    """(N,) bool: each point (gu, gv) lies among samples: the camera pixels at the floor and the ceiling of
+    ``gu + reach_px`` and ``gu - reach_px`` (and of ``gv`` likewise) all hold one.
+
+    uv : (M, 2) finite sample positions, camera pixels (each marks its nearest pixel); box : (u0, v0, w, h)
+    containing them.  reach_px in [0, 0.5]: how far a point may lie beyond the outermost samples.  A point on
+    a pixel row or column needs only that row's or column's pixels.
+    """
+    u0, v0, w, h = box
+    held = np.zeros((h + 1, w + 1), bool)
+    iu = np.clip(np.rint(uv[:, 0]).astype(np.int64) - u0, 0, w)
+    iv = np.clip(np.rint(uv[:, 1]).astype(np.int64) - v0, 0, h)
+    held[iv, iu] = True
+    # a gap of up to 4 pixels between held ones (two samples rounded to one pixel, a hole the prior bridges)
+    # is interpolated over, not extrapolated
+    # (padded: the closing must not grow the held pixels into the box's margin)
+    held = cv2.morphologyEx(np.pad(held, 2).view(np.uint8), cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8))[2:-2, 2:-2].view(bool)
+    t = max(float(reach_px), 1e-4)
+    a0 = np.floor(gu - u0 + t).astype(np.int64)
+    a1 = np.ceil(gu - u0 - t).astype(np.int64)
+    b0 = np.floor(gv - v0 + t).astype(np.int64)
+    b1 = np.ceil(gv - v0 - t).astype(np.int64)
+    inside = (a1 >= 0) & (b1 >= 0) & (a0 <= w) & (b0 <= h)
+    a0, a1, b0, b1 = (np.clip(x, 0, n) for x, n in ((a0, w), (a1, w), (b0, h), (b1, h)))
+    return inside & held[b0, a0] & held[b0, a1] & held[b1, a0] & held[b1, a1]
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -8,7 +8,7 @@ import pytest
 
 from fringescan.core.cpd import DisplacementField
 from fringescan.core.superres import SuperResOptions, super_resolve
-from fringescan.core.temporal import nearest_corner_gap, sample_maps
+from fringescan.core.temporal import between_samples, nearest_corner_gap, sample_maps
 from fringescan.sim.synthetic_face import SyntheticCamera, SyntheticFace, synthetic_frame
 
 
@@ -111,3 +111,33 @@ def test_shift_add_channels_are_the_plain_shift_and_add():
     gu, gv = both.camera_coords()
     truth = 700 + 0.05 * gu
     assert np.sqrt(np.nanmean((both.image[0] - truth) ** 2)) < 0.05
+
+
+def test_between_samples_keeps_points_among_samples_and_drops_extrapolated_ones():
+    # samples on the integer pixels of columns 10..40, rows 5..35, but for a 6 x 6 hole at 20..25 x 15..20 and
+    # a missing pixel at (32, 28)
+    us, vs = np.meshgrid(np.arange(10, 41), np.arange(5, 36))
+    keep = ~(((us >= 20) & (us <= 25) & (vs >= 15) & (vs <= 20)) | ((us == 32) & (vs == 28)))
+    uv = np.stack([us[keep], vs[keep]], 1).astype(np.float64)
+    box = (8, 3, 36, 36)
+    # HR centres of a 1.5x grid over the box, as super_resolve places them: 1/6 or 1/2 px off the pixels
+    ju, iv = np.meshgrid(np.arange(54), np.arange(54))
+    gu, gv = 8 + (ju.ravel() + 0.5) / 1.5 - 0.5, 3 + (iv.ravel() + 0.5) / 1.5 - 0.5
+
+    def among(t):      # within the samples' rectangle, not in the hole (a lone missing pixel is interpolated over)
+        inside = (gu >= 10 - t) & (gu <= 40 + t) & (gv >= 5 - t) & (gv <= 35 + t)
+        hole = (gu > 19 + t) & (gu < 26 - t) & (gv > 14 + t) & (gv < 21 - t)
+        return inside & ~hole
+
+    strict = between_samples(uv, box, gu, gv)
+    assert np.array_equal(strict, among(0.0))
+    # with a reach of 0.2 px the HR pixels 1/6 px outside the border samples stay, those 1/2 px out go
+    reach = between_samples(uv, box, gu, gv, 0.2)
+    assert np.array_equal(reach, among(0.2))
+    assert (reach & ~strict).sum() > 0
+    # a point on a pixel column needs that column only; beyond the reach it is dropped
+    assert between_samples(uv, box, np.array([40.0, 40.0, 10.0, 32.0]), np.array([7.3, 35.0, 5.0, 28.0])).all()
+    assert not between_samples(uv, box, np.array([40.3, 22.5]), np.array([7.3, 17.5]), 0.2).any()
+    # sub-pixel samples (registered earlier frames) mark their nearest pixel
+    moved = uv + np.random.default_rng(0).uniform(-0.45, 0.45, uv.shape)
+    assert np.array_equal(between_samples(moved, box, gu, gv, 0.2), reach)
