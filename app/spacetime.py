@@ -134,6 +134,7 @@ class TemporalOptions:
     carry_min_samples: int = 3
     carry_stride: int = 3
     reach_hr_px: float = 0.5
+    merge_views: bool = True
     # 1000 points query the k-d tree faster on one thread than the threads take to start
     cpd: CPDOptions = field(default_factory=lambda: CPDOptions(workers=1))
     superres: SuperResOptions = field(default_factory=SuperResOptions)
@@ -498,6 +499,14 @@ class TemporalFuser:
             out_src.append(np.full(len(iv), CAMERAS.index(cam), np.uint8))
             lap(f"superres_{cam}")
 
+        if opt.merge_views and len(report.maps) == 2:
+            # where both HR maps hold the surface, each point is averaged with the other map's (as the spatial
+            # cloud averages the two views): their errors are partly independent
+            merged = self._merge_views(cams, report, opt)
+            for k, cam in enumerate(report.maps):
+                out_pts[k] = merged[cam]
+            lap("merge_views")
+
         # --- earlier surface the newest frame has no sample of ------------------------------------------
         if opt.carry and self._frames:
             carried = self._carried(cams, hr)
@@ -525,6 +534,26 @@ class TemporalFuser:
         report.timings_ms["total"] = 1000 * (time.perf_counter() - t_start)
         return PointCloud(np.concatenate(out_pts).astype(np.float32), np.concatenate(out_col),
                           np.concatenate(out_src))
+
+    def _merge_views(self, cams: dict, report: FusionReport, opt: TemporalOptions) -> dict[str, np.ndarray]:
+        """Per camera, its HR map's valid points (raster order), each averaged with the other camera's HR map
+        at its projection there where that one holds a point within the temporal gate."""
+        gate = max(opt.temporal_gate_mm, opt.gate_sigmas * min(report.noise_mm.values()))
+        out = {}
+        for a, b in (("left", "right"), ("right", "left")):
+            ma, mb = report.maps[a], report.maps[b]
+            (ub, vb), sb = report.grids[b]
+            p = ma.xyz[ma.valid]
+            uv = project_rays(cams[b]["H"], p, self.centres[b])
+            other = np.moveaxis(np.where(mb.valid[..., None], mb.xyz, np.nan), -1, 0)
+            q, _ = sample_maps(other, (uv[:, 0] - ub + 0.5) * sb - 0.5, (uv[:, 1] - vb + 0.5) * sb - 0.5)
+            q = q.T
+            with np.errstate(invalid="ignore"):
+                ok = np.all(np.isfinite(q), axis=1) & (np.linalg.norm(q - p, axis=1) < gate)
+            p = p.copy()
+            p[ok] = 0.5 * (p[ok] + q[ok])
+            out[a] = p
+        return out
 
     def _anchors(self, prev: _Stored, reg: CPDResult, cams: dict, report: FusionReport) -> dict:
         """The registration's support for the carry test: the previous frame's subsample (the points the

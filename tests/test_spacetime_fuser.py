@@ -142,3 +142,25 @@ def test_region_occluded_in_the_newest_frame_is_completed_while_the_face_moves(s
     filled = out.points[surface_distance(face, out.points, fr.t) < 10]
     assert rms(surface_distance(face, filled, fr.t)) < 0.2
     assert np.percentile(surface_distance(face, out.points, fr.t), 99.5) < 1.0
+
+
+@pytest.mark.parametrize("seed", [2, 9])
+def test_the_two_views_are_averaged_where_both_hold_the_surface(seed):
+    # one frame (K=1): what the merge of the left and right HR maps alone does; the two maps' noise is independent
+    cams = pair()
+    face = static_face()
+    fr = synthetic_frame(face, cams, 0, noise_mm=0.15, seed=seed)
+    got = {}
+    for merge in (False, True):
+        fuser = TemporalFuser(rig_for(cams), window=1, options=TemporalOptions(merge_views=merge))
+        got[merge] = fuser.push(result_of(fr))
+    alone, merged = got[False], got[True]
+    assert len(merged) == len(alone) and np.array_equal(merged.source, alone.source)
+    d_alone = surface_distance(face, alone.points, fr.t)
+    d_merged = surface_distance(face, merged.points, fr.t)
+    assert rms(d_merged) < 0.9 * rms(d_alone), (rms(d_merged), rms(d_alone))
+    # a point only moves half-way to its partner, and only when the two agree within the gate
+    gate = max(TemporalOptions().temporal_gate_mm, TemporalOptions().gate_sigmas * min(fuser.last.noise_mm.values()))
+    moved = np.linalg.norm(merged.points - alone.points, axis=1)
+    assert moved.max() <= 0.5 * gate + 1e-4
+    assert np.mean(moved > 0) > 0.5
