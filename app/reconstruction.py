@@ -384,21 +384,15 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     def phase_of(c: str) -> HalfPeriodPhase:
         return half_period_phase(fms[c].sine, cross[c], do, fms[c].modulation, floor)
 
-    ph_early = None
+    # the intra-fringe phases (they need no match) come after the search, both views at once: beside it
+    # they made three threads on two cores (two free cores, head 1600x1200: matching + phases 156 -> 149 ms)
     if match is None:
-        # the search shares its rows with the pool (one range here, one there); the intra-fringe phases
-        # (they need no match) meanwhile on the pool's other thread
-        if nt >= 2 and o.dense:
-            ph_early = _pool().submit(lambda: {c: phase_of(c) for c in ("left", "right")})
-        try:
-            match, row_match = match_crossings(cross["left"], cross["right"], fms["left"].white, fms["right"].white,
-                                               mo, coarse_rows=o.coarse_rows,
-                                               masks=(regions["left"].mask, regions["right"].mask),
-                                               with_row_matches=True, map_rows=_map_rows if nt >= 2 else None,
-                                               right_view=right_view)
-        finally:
-            if ph_early is not None:
-                wait([ph_early])  # never leave the pool's work running behind an error
+        # the search shares its rows with the pool (one range here, one there)
+        match, row_match = match_crossings(cross["left"], cross["right"], fms["left"].white, fms["right"].white,
+                                           mo, coarse_rows=o.coarse_rows,
+                                           masks=(regions["left"].mask, regions["right"].mask),
+                                           with_row_matches=True, map_rows=_map_rows if nt >= 2 else None,
+                                           right_view=right_view)
     clock.lap("matching")
     ok = match >= 0
     if ok.sum() < 10:
@@ -413,7 +407,7 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     # pool while the projector's axis and pencil are fitted here
     ph, dense_future = None, None
     if o.dense:
-        ph = ph_early.result() if ph_early is not None else per_view(phase_of)
+        ph = per_view(phase_of)
         clock.lap("dense_phase")
         inv = np.full(len(cross["right"]), -1, np.int64)
         inv[match[ok]] = np.flatnonzero(ok)

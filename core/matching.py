@@ -15,7 +15,7 @@ import numba
 import numpy as np
 
 from .fringes import Crossings
-from .selection import median, small_median
+from .selection import median
 
 # sample offsets across the fringe (local half-periods) and along it (rows) for the texture
 # descriptor: wide enough that smooth texture still tells a fringe from its neighbour one period away
@@ -25,6 +25,10 @@ _OFFSETS_Y = np.array([-5.0, 0.0, 5.0], np.float32)
 # with the span, so once the alignment is known a short span keeps more true matches
 _NEAR_X = np.array([-1.0, -0.5, 0.0, 0.5, 1.0], np.float32)
 _NEAR_Y = np.array([-2.0, 0.0, 2.0], np.float32)
+# extend_runs' tolerances (local half-periods): the disparity step from the matched neighbour, and the
+# distance from the prior
+_EXTEND_STEP_TOL = 0.75
+_EXTEND_PRIOR_TOL = 0.9
 
 # ``map_rows(fn, ranges) -> [fn(lo, hi) for (lo, hi) in ranges]``, the results in order: a caller may
 # run the calls on its own threads (the kernels release the GIL); core runs them here in turn
@@ -35,15 +39,43 @@ def _in_turn(fn: Callable, ranges: Sequence[tuple[int, int]]) -> list:
     return [fn(lo, hi) for lo, hi in ranges]
 
 
+def _together(map_rows: MapRows | None, *fns: Callable) -> list:
+    """``[fn() for fn in fns]`` through ``map_rows`` (one call a range), e.g. the two views side by side."""
+    return (map_rows or _in_turn)(lambda i, _: fns[i](), [(i, i + 1) for i in range(len(fns))])
+
+
 def _split(weights: np.ndarray, parts: int) -> list[tuple[int, int]]:
     """``parts`` contiguous (lo, hi) ranges of ``weights``' indices holding about equal sums."""
     n = len(weights)
     if parts < 2 or n < 2:
         return [(0, n)]
-    cum = np.cumsum(np.asarray(weights, np.float64))
-    cuts = np.searchsorted(cum, cum[-1] * np.arange(1, parts) / parts)
-    bounds = np.r_[0, np.clip(cuts, 0, n), n]
-    return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+    weights = np.asarray(weights)
+    # whole weights (counts, flags) add up exactly in integers, in any order
+    whole = weights.dtype.kind in "biu"
+    total = (int(np.count_nonzero(weights)) if weights.dtype == np.bool_ else int(weights.sum())) if whole else None
+    cuts = _cuts(weights, parts, 0 if whole else 0.0, total)
+    bounds = [0, *cuts.tolist(), n]
+    return [(a, b) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+
+
+@numba.njit(cache=True, nogil=True)
+def _cuts(weights, parts, zero, total):
+    # np.searchsorted(np.cumsum(weights, float64), total * k / parts) for k = 1..parts-1 without the (N,)
+    # sums (many calls a frame, on arrays of every crossing): the same running sum, walked to the last cut
+    if total is None:
+        total = zero
+        for v in weights:
+            total += v
+    out = np.empty(parts - 1, np.int64)
+    acc = zero
+    i = 0
+    for k in range(1, parts):
+        t = np.float64(total) * k / parts
+        while i < weights.size and acc + weights[i] < t:
+            acc += weights[i]
+            i += 1
+        out[k - 1] = i
+    return out
 
 
 @dataclass(frozen=True)
@@ -136,58 +168,75 @@ def local_widths(c: Crossings, radius: int = 3, map_rows: MapRows | None = None)
 
 @numba.njit(cache=True, nogil=True)
 def _widths_kernel(x, rs, radius, y0, y1, out):
-    buf = np.empty(2 * radius + 2)
+    # the gaps lo..hi of each crossing's window kept sorted: the window slides along the row, so each
+    # crossing removes and inserts a gap or two instead of sorting all (small_median's value)
+    win = np.empty(2 * radius + 2)
     for y in range(y0, y1):
         a0, a1 = rs[y], rs[y + 1]
+        w_lo, w_hi, wn = a0, a0, 0  # win[:wn] = sorted gaps w_lo..w_hi (gap b: x[b + 1] - x[b])
         for a in range(a0, a1):
             lo = max(a0, a - radius)
             hi = min(a1 - 1, a + radius)
-            k = 0
-            for b in range(lo, hi):
-                buf[k] = x[b + 1] - x[b]
-                k += 1
-            out[a] = small_median(buf, k) if k > 0 else 0.0
+            for b in range(w_lo, min(lo, w_hi)):
+                v = x[b + 1] - x[b]
+                i = 0
+                while i < wn - 1 and win[i] != v:  # a short window: a scan finds it sooner than a bisection
+                    i += 1
+                wn -= 1
+                for q in range(i, wn):
+                    win[q] = win[q + 1]
+            for b in range(max(w_hi, lo), hi):
+                wn = _sorted_insert(win, wn, x[b + 1] - x[b])
+            w_lo, w_hi = lo, hi
+            out[a] = (win[wn // 2] if wn % 2 == 1 else 0.5 * (win[wn // 2 - 1] + win[wn // 2])) if wn > 0 else 0.0
     return out
 
 
 @numba.njit(cache=True, nogil=True)
-def _descriptor_kernel(img, mask, x, rows, hw, ox, oy, which, out):
+def _descriptor_kernel(img, mask, x, rs, widths, ox, oy, wanted, y0, y1, out):
+    # the crossings of rows y0..y1: samples on the wanted rows, -1 on the others
     h, w = img.shape
-    for a in which:
-        tot = 0.0
-        cnt = 0
-        k = 0
-        for yo in oy:
-            yy = rows[a] + yo
-            y_in = 0.0 <= yy <= h - 1.001
-            y0 = int(yy)
-            fy = yy - y0
-            ym = int(yy + 0.5)
-            for xo in ox:
-                xx = x[a] + xo * hw[a]
-                if not (y_in and 0.0 <= xx <= w - 1.001):
-                    out[a, k] = -1.0  # off the image: no evidence either way
+    for y in range(y0, y1):
+        if not wanted[y]:
+            out[rs[y]:rs[y + 1]] = -1.0
+            continue
+        for a in range(rs[y], rs[y + 1]):
+            wa = np.float64(widths[a])
+            hw = 1.0 if wa < 1.0 else wa  # np.maximum(widths, 1.0), NaN kept
+            tot = 0.0
+            cnt = 0
+            k = 0
+            for yo in oy:
+                yy = y + yo
+                y_in = 0.0 <= yy <= h - 1.001
+                yi = int(yy)
+                fy = yy - yi
+                ym = int(yy + 0.5)
+                for xo in ox:
+                    xx = x[a] + xo * hw
+                    if not (y_in and 0.0 <= xx <= w - 1.001):
+                        out[a, k] = -1.0  # off the image: no evidence either way
+                        k += 1
+                        continue
+                    if not mask[ym, int(xx + 0.5)]:
+                        # off the lit object: what lies there differs between the views (a limb, the
+                        # background), so it is no evidence either way
+                        out[a, k] = -1.0
+                        k += 1
+                        continue
+                    x0 = int(xx)
+                    fx = xx - x0
+                    v = img[yi, x0] * (1 - fx) + img[yi, x0 + 1] * fx
+                    if fy != 0.0:  # on a pixel row (the offsets are whole rows) the row below weighs 0 exactly
+                        v = v * (1 - fy) + (img[yi + 1, x0] * (1 - fx) + img[yi + 1, x0 + 1] * fx) * fy
+                    out[a, k] = v
+                    tot += v
+                    cnt += 1
                     k += 1
-                    continue
-                if not mask[ym, int(xx + 0.5)]:
-                    # off the lit object: what lies there differs between the views (a limb, the
-                    # background), so it is no evidence either way
-                    out[a, k] = -1.0
-                    k += 1
-                    continue
-                x0 = int(xx)
-                fx = xx - x0
-                v = img[y0, x0] * (1 - fx) + img[y0, x0 + 1] * fx
-                if fy != 0.0:  # on a pixel row (the offsets are whole rows) the row below weighs 0 exactly
-                    v = v * (1 - fy) + (img[y0 + 1, x0] * (1 - fx) + img[y0 + 1, x0 + 1] * fx) * fy
-                out[a, k] = v
-                tot += v
-                cnt += 1
-                k += 1
-        mean = max(tot / max(cnt, 1), 1.0)  # grey levels: a black patch is not amplified into noise
-        for q in range(k):
-            if out[a, q] >= 0.0:
-                out[a, q] /= mean
+            mean = max(tot / max(cnt, 1), 1.0)  # grey levels: a black patch is not amplified into noise
+            for q in range(k):
+                if out[a, q] >= 0.0:
+                    out[a, q] /= mean
     return out
 
 
@@ -203,26 +252,45 @@ def texture_descriptors(white: np.ndarray, c: Crossings, widths: np.ndarray,
     out of the comparison: a sentinel rather than NaN keeps the comparison loop free of branches.
     near : the short-span descriptor (for matching once the alignment is known).
     rows : optional image rows whose crossings are wanted; the others get no samples (-1).
-    map_rows : optional runner of ranges of the wanted crossings (see ``MapRows``).
+    map_rows : optional runner of row ranges (see ``MapRows``).
     """
+    out, fn, weights = _descriptor_job(white, c, widths, mask, near, rows)
+    (map_rows or _in_turn)(fn, _split(weights, 2) if map_rows is not None else [(0, weights.size)])
+    return out
+
+
+def _descriptor_job(white, c, widths, mask, near, rows):
+    """texture_descriptors' (output, fn(y0, y1) filling it for those rows, work weight of each row);
+    ``widths`` is read when fn runs."""
     ox, oy = (_NEAR_X, _NEAR_Y) if near else (_OFFSETS_X, _OFFSETS_Y)
     out = np.empty((len(c), ox.size * oy.size), np.float32)
-    if len(c) == 0:
-        return out
+    h = c.row_start.size - 1
     if rows is None:
-        which = np.arange(len(c))
+        wanted = np.ones(h, np.bool_)
     else:
-        out[:] = -1.0
-        rs = c.row_start
-        rows = np.asarray(rows, np.int64)
-        which = np.concatenate([np.arange(rs[y], rs[y + 1]) for y in rows]) if rows.size else np.zeros(0, np.int64)
-    hw = np.maximum(np.asarray(widths, np.float64), 1.0)
+        wanted = np.zeros(h, np.bool_)
+        wanted[np.asarray(rows, np.int64)] = True
     m = np.ones(white.shape, np.bool_) if mask is None else np.asarray(mask, np.bool_)
-    img, rows_f, ox, oy, which = (np.asarray(white, np.float32), c.rows.astype(np.float64), ox.astype(np.float64),
-                                  oy.astype(np.float64), which.astype(np.int64))
-    parts = _split(np.ones(which.size), 2) if map_rows is not None else [(0, which.size)]
-    (map_rows or _in_turn)(lambda i0, i1: _descriptor_kernel(img, m, c.x, rows_f, hw, ox, oy, which[i0:i1], out), parts)
-    return out
+    img, ox, oy = np.asarray(white, np.float32), ox.astype(np.float64), oy.astype(np.float64)
+    widths = np.asarray(widths)
+    # a crossing's samples cost about its K entries' fill times 20
+    weights = np.diff(c.row_start) * np.where(wanted, 20, 1) + 1
+    return out, lambda y0, y1: _descriptor_kernel(img, m, c.x, c.row_start, widths, ox, oy, wanted, y0, y1, out), weights
+
+
+def _rows_of_both(map_rows: MapRows | None, left_job: tuple, right_job: tuple) -> None:
+    """``fn(y0, y1)`` of each view's ``(fn, weight of each row)`` over all its rows, the two views' rows
+    handed to ``map_rows`` together (one hand-out, ranges of about equal weight)."""
+    (fl, wl), (fr, wr) = left_job, right_job
+    hl = wl.size
+
+    def run(lo: int, hi: int) -> None:
+        if lo < hl:
+            fl(lo, min(hi, hl))
+        if hi > hl:
+            fr(max(lo, hl) - hl, hi - hl)
+
+    (map_rows or _in_turn)(run, _split(np.r_[wl, wr], 2) if map_rows is not None else [(0, hl + wr.size)])
 
 
 @numba.njit(cache=True, nogil=True)
@@ -479,11 +547,20 @@ def crossing_features(left: Crossings, right: Crossings, white_left: np.ndarray,
     """(left widths, left descriptors, right widths, right descriptors) for :func:`match_rows`
     (``widths``: the two local widths if already known; ``rows``: only the crossings of these rows
     get descriptors; ``map_rows``: optional runner of row ranges, see ``MapRows``)."""
-    lw, rw = widths if widths is not None else (local_widths(left, map_rows=map_rows),
-                                                local_widths(right, map_rows=map_rows))
     ml, mr = masks if masks is not None else (None, None)
-    return (lw, texture_descriptors(white_left, left, lw, ml, near, rows, map_rows), rw,
-            texture_descriptors(white_right, right, rw, mr, near, rows, map_rows))
+    lw, rw = widths if widths is not None else (np.zeros(len(left), np.float32), np.zeros(len(right), np.float32))
+    jobs = []
+    for c, white, w, mask in ((left, white_left, lw, ml), (right, white_right, rw, mr)):
+        out, fn, weights = _descriptor_job(white, c, w, mask, near, rows)
+        if widths is None:  # a row's descriptors need its own crossings' widths only: found first, by row
+            def fn(y0, y1, c=c, w=w, descr=fn):
+                _widths_kernel(c.x, c.row_start, 3, y0, y1, w)  # local_widths(c)
+                descr(y0, y1)
+
+            weights = weights + np.diff(c.row_start)
+        jobs.append((out, fn, weights))
+    _rows_of_both(map_rows, jobs[0][1:], jobs[1][1:])
+    return lw, jobs[0][0], rw, jobs[1][0]
 
 
 def match_rows(left: Crossings, right: Crossings, white_left: np.ndarray, white_right: np.ndarray,
@@ -547,6 +624,12 @@ class CurveOrder:
     order: np.ndarray
     labels: np.ndarray
     rows: np.ndarray
+    starts: np.ndarray | None = None  # where each curve starts in that order, then len(order) (found if not given)
+
+    def __post_init__(self) -> None:
+        if self.starts is None:
+            lab = self.labels
+            object.__setattr__(self, "starts", np.r_[0, np.flatnonzero(lab[1:] != lab[:-1]) + 1, lab.size])
 
     @classmethod
     def of(cls, rows: np.ndarray, labels: np.ndarray) -> CurveOrder:
@@ -555,20 +638,20 @@ class CurveOrder:
         if lab.size and lab.min() >= 0 and lab.max() < lab.size and np.all(np.diff(rows) >= 0):
             # crossings come row by row, so a stable sort by label alone is the lexsort; labels that
             # are crossing indices (link_fringe_curves) sort by counting
-            order = _counting_sort(lab)
+            order = _counting_sort(lab, lab.size)
         else:
             order = np.lexsort((rows, lab))
         return cls(order, lab[order], rows[order])
 
 
 @numba.njit(cache=True, nogil=True)
-def _counting_sort(keys):
-    # stable argsort of keys in 0..n-1
+def _counting_sort(keys, nkeys):
+    # stable argsort of keys in 0..nkeys-1
     n = keys.size
-    start = np.zeros(n + 1, np.int64)
+    start = np.zeros(nkeys + 1, np.int64)
     for i in range(n):
         start[keys[i] + 1] += 1
-    for k in range(n):
+    for k in range(nkeys):
         start[k + 1] += start[k]
     order = np.empty(n, np.int64)
     for i in range(n):
@@ -599,35 +682,76 @@ def disparity_prior(left: Crossings, right: Crossings, match: np.ndarray, labels
     """
     out = np.full(len(left), np.nan)
     need = np.ones(len(left), np.bool_) if need is None else np.asarray(need, np.bool_)
-    ok = match >= 0
-    if not ok.any():
+    if not (match >= 0).any():
         return out
-    rows = left.rows
     disp = _disparities(left.x, right.x, match)
     run = map_rows or _in_turn
     n = len(left)
     if labels is not None:
         if not isinstance(curve_order, CurveOrder):
+            rows = left.rows
             curve_order = (CurveOrder.of(rows, labels) if curve_order is None
                            else CurveOrder(curve_order, np.asarray(labels, np.int64)[curve_order], rows[curve_order]))
         order, lab_s, rows_s = curve_order.order, curve_order.labels, curve_order.rows
-        need_s = need[order]
         parts = [(0, n)]
         if map_rows is not None:  # halves of about equal need, cut between two curves
-            starts = np.r_[0, np.flatnonzero(lab_s[1:] != lab_s[:-1]) + 1, n]
-            cut = starts[min(np.searchsorted(starts, _split(need_s, 2)[0][1]), starts.size - 1)]
-            parts = [(0, int(cut)), (int(cut), n)]
-        disp_s = disp[order]
-        run(lambda s0, s1: _curve_prior_kernel(order, lab_s, rows_s, disp_s, need_s, left.x, rows_radius, min_votes,
+            cut = _curve_cut(order, need, curve_order.starts)
+            parts = [(0, cut), (cut, n)]
+        run(lambda s0, s1: _curve_prior_kernel(order, lab_s, rows_s, disp, need, left.x, rows_radius, min_votes,
                                                s0, s1, out), parts)
     widths = np.maximum(local_widths(left) if widths is None else widths, 1.0)
     rr_fb = rows_radius if fallback_rows_radius is None else int(fallback_rows_radius)
     mrs, mx, md, nxt = _matched_by_row(left.x, left.row_start, disp)
     left_to_do = need & np.isnan(out)
-    parts = _split(left_to_do, 2) if map_rows is not None else [(0, n)]
-    run(lambda a0, a1: _prior_kernel(left.x, rows, mrs, mx, md, nxt, widths, rr_fb, cols_radius_widths, min_votes,
-                                     left_to_do, a0, a1, out), parts)
+    parts = [(0, n)]
+    if map_rows is not None:  # halves of about equal work: a crossing costs about the matches its window holds
+        cut = _window_cut(left_to_do, left.row_start, mrs, rr_fb, 2.0 * cols_radius_widths)
+        parts = [(0, cut), (cut, n)]
+    run(lambda a0, a1: _prior_kernel(left.x, left.row_start, mrs, mx, md, nxt, widths, rr_fb, cols_radius_widths,
+                                     min_votes, left_to_do, a0, a1, out), parts)
     return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _curve_cut(order, need, starts):
+    # the start of the first curve at or after the middle of the work in curve order: every crossing
+    # is walked, a needed one costs a window median besides (about 8 walks)
+    total = order.size
+    for v in need:
+        total += 8 * v
+    t = total / 2
+    acc = 0
+    k = 0
+    while k < order.size and acc + 1 + 8 * need[order[k]] < t:
+        acc += 1 + 8 * need[order[k]]
+        k += 1
+    return starts[min(np.searchsorted(starts, k), starts.size - 1)]
+
+
+@numba.njit(cache=True, nogil=True)
+def _window_cut(todo, rs, mrs, rr, span):
+    # the crossing at the middle of the fallback prior's work: a crossing to do costs 1 plus about the
+    # matches in its window, span local widths (one crossing each) on each row of rr rows around
+    h = rs.size - 1
+    share = np.empty(h + 1)  # running sum of the rows' matched shares
+    share[0] = 0.0
+    for y in range(h):
+        share[y + 1] = share[y] + (mrs[y + 1] - mrs[y]) / max(rs[y + 1] - rs[y], 1)
+    cost = np.empty(h)
+    total = 0.0
+    for y in range(h):
+        cost[y] = 1.0 + span * (share[min(y + rr + 1, h)] - share[max(y - rr, 0)])
+        for a in range(rs[y], rs[y + 1]):
+            if todo[a]:
+                total += cost[y]
+    acc = 0.0
+    for y in range(h):
+        for a in range(rs[y], rs[y + 1]):
+            if todo[a]:
+                acc += cost[y]
+                if acc >= 0.5 * total:
+                    return a
+    return rs[h]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -660,12 +784,12 @@ def _sorted_remove(win, wn, v):
 
 
 @numba.njit(cache=True, nogil=True)
-def _curve_prior_kernel(order, lab_s, rows_s, disp_s, need_s, x, rr, min_votes, s0, s1, out):
+def _curve_prior_kernel(order, lab_s, rows_s, disp, need, x, rr, min_votes, s0, s1, out):
     # per fringe curve (crossings sorted by row; ``*_s`` are in that order), the median disparity of
     # its matched crossings in a window centred on the row: centred so that a trend along the fringe
     # (a slanted surface) gives its value at the row, not a value pulled towards the curve's middle
     # near its ends.  The curve's matched crossings are gathered once; each window is found by
-    # bisection in them.  Sorted places s0..s1 (whole curves).
+    # bisection in them.  Sorted places s0..s1 (whole curves); disp and need by crossing.
     n = s1
     mrow = np.empty(n, np.int64)
     mval = np.empty(n, np.float64)
@@ -675,17 +799,21 @@ def _curve_prior_kernel(order, lab_s, rows_s, disp_s, need_s, x, rr, min_votes, 
     while s < n:
         e = s
         lab = lab_s[s]
-        cnt_m = 0
         wanted = False
         while e < n and lab_s[e] == lab:
-            v = disp_s[e]
+            wanted |= need[order[e]]
+            e += 1
+        if not wanted:  # (most curves, in the grow passes): their matches are not gathered
+            s = e
+            continue
+        cnt_m = 0
+        for q in range(s, e):
+            v = disp[order[q]]
             if not np.isnan(v):
-                mrow[cnt_m] = rows_s[e]
+                mrow[cnt_m] = rows_s[q]
                 mval[cnt_m] = v
                 cnt_m += 1
-            wanted |= need_s[e]
-            e += 1
-        if cnt_m >= min_votes and wanted:
+        if cnt_m >= min_votes:
             y_first = rows_s[s]
             y_last = rows_s[e - 1]
             # the window's matches kept sorted (win[:wn] = mval[w_lo:w_hi]): the window slides down the
@@ -693,7 +821,7 @@ def _curve_prior_kernel(order, lab_s, rows_s, disp_s, need_s, x, rr, min_votes, 
             w_lo, w_hi, wn = 0, 0, 0
             lo, hi = 0, 0
             for k in range(s, e):
-                if not need_s[k]:
+                if not need[order[k]]:
                     continue
                 y = rows_s[k]
                 r = min(rr, y - y_first, y_last - y)
@@ -755,18 +883,20 @@ def _matched_by_row(x, rs, disp):
 
 
 @numba.njit(cache=True, nogil=True)
-def _prior_kernel(x, rows, mrs, mx, md, nxt, widths, rr, cw, min_votes, need, a0, a1, out):
-    # the crossings a0..a1 (see _matched_by_row for the first four arrays)
+def _prior_kernel(x, rs, mrs, mx, md, nxt, widths, rr, cw, min_votes, need, a0, a1, out):
+    # the crossings a0..a1 (see _matched_by_row for mrs..nxt; rs: the crossings' row starts)
     h = mrs.size - 1
     buf = np.empty(4096, np.float64)
     # where the last window began in each row: the crossings of a row come in order, so each window
     # row's start is walked on from there (np.searchsorted's answer, found in a few steps)
     hint = mrs[:-1].copy()
     y_last = -1
+    y = np.searchsorted(rs, a0, side="right") - 1  # the row of crossing a, walked on with a
     for a in range(a0, a1):
+        while rs[y + 1] <= a:
+            y += 1
         if out[a] == out[a] or not need[a]:
             continue  # already set from its fringe curve, or not wanted
-        y = rows[a]
         if y != y_last:
             for yy in range(max(0, y - rr), min(h - 1, y + rr) + 1):
                 hint[yy] = mrs[yy]
@@ -856,14 +986,17 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
 
     o = options or MatchOptions()
     h = left.row_start.size - 1
-    labels = link_fringe_curves(left.x, left.polarity, left.row_start)
-    curves = CurveOrder.of(left.rows, labels)  # every prior pass walks the crossings by curve, then row
-    order = curves.order
     step = max(1, h // max(1, coarse_rows))
     coarse = np.arange(step // 2, h, step)
     # the wide descriptors serve the coarse rows only (unless the coarse pass fails and every row runs)
     feats = crossing_features(left, right, white_left, white_right, masks, rows=coarse, map_rows=map_rows)
-    gaps = (log_side_gaps(left), log_side_gaps(right))  # every pass below compares the same widths
+
+    def fringe_curves():
+        labels = link_fringe_curves(left.x, left.polarity, left.row_start)
+        return labels, CurveOrder.of(left.rows, labels)  # every prior pass walks the crossings by curve, then row
+
+    # the fringe curves beside the gaps every pass below compares (numpy's loops release the GIL)
+    (labels, curves), gaps = _together(map_rows, fringe_curves, lambda: (log_side_gaps(left), log_side_gaps(right)))
     o1 = dataclasses.replace(o, texture_scale=o.coarse_texture_scale)
     m1 = match_rows(left, right, white_left, white_right, o1, rows=coarse, features=feats, gaps=gaps, map_rows=map_rows)
     if (m1 >= 0).sum() < 20:
@@ -897,7 +1030,7 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
     if o.order_correction:
         m2, info = correct_fringe_order(left, right, m2, white_left, white_right, labels,
                                         disparity_range_px=o.disparity_range_px, z_threshold=o.order_z_threshold,
-                                        widths=feats[0], curve_order=order, map_rows=map_rows)
+                                        widths=feats[0], curve_order=curves, map_rows=map_rows)
         samples = info.get("samples")
     row_matches = m2.copy()
     # the long-curve prior cannot follow a steep bump (a nose sticks out by several half-periods of
@@ -912,10 +1045,7 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
         before = m2
         if not ((m2 < 0) & np.isfinite(prior3)).any():
             break
-        m2, added = grow_matches(left, right, m2, prior3, hw, near, o.disparity_range_px, o.grow_tol_widths, o,
-                                 o.grow_max_cost, gaps=gaps, map_rows=map_rows)
-        m2, extended = extend_runs(left, right, m2, hw, near, prior3, o.disparity_range_px, options=o,
-                                   max_cost=o.extend_max_cost, gaps=gaps, map_rows=map_rows)
+        m2, added, extended = _grow_and_extend(left, right, m2, prior3, hw, near, gaps, o, map_rows)
         if added + extended == 0 or p == o.grow_passes - 1:
             break
         seeds = (m2 >= 0) & (before < 0)
@@ -924,15 +1054,17 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
                                                    4.0, a0, a1),
             _split(seeds, 2) if map_rows is not None else [(0, len(left))])
         need = (m2 < 0) & np.logical_or.reduce(near_new)
+    regions = None  # of m2, when known
     if o.order_correction and o.grow_passes > 0:
-        m2, _ = correct_fringe_order(left, right, m2, white_left, white_right, labels,
-                                     disparity_range_px=o.disparity_range_px, z_threshold=o.order_z_threshold,
-                                     widths=feats[0], curve_order=order, map_rows=map_rows, samples=samples)
+        m2, info = correct_fringe_order(left, right, m2, white_left, white_right, labels,
+                                        disparity_range_px=o.disparity_range_px, z_threshold=o.order_z_threshold,
+                                        widths=feats[0], curve_order=curves, map_rows=map_rows, samples=samples)
+        regions = info["region"] if info["moved"] == 0 else None  # nothing moved: the same matches
     if o.edge_slides:
         if right_view is None:
             hr, wr = np.asarray(white_right).shape[:2]
             right_view = (np.zeros(hr), np.full(hr, wr - 1.0))
-        m2, _ = unmatch_edge_slides(left, right, m2, labels, feats[0], right_view, curve_order=order)
+        m2, _ = unmatch_edge_slides(left, right, m2, labels, feats[0], right_view, curve_order=curves, regions=regions)
     prior2 = disparity_prior(left, right, m2, labels, cols_radius_widths=0.75, widths=feats[0], need=m2 >= 0,
                              curve_order=curves, map_rows=map_rows)
     ok = m2 >= 0
@@ -985,6 +1117,21 @@ def _interval_samples(img, x, rs, us, y0, y1, out):
 
 
 @numba.njit(cache=True, nogil=True)
+def _intervals(match, rs, reg):
+    # the half-periods between row neighbours matched to neighbouring right crossings: (left crossing a,
+    # its partner, row, region), in the order of a
+    n = match.size
+    a, b, y, r = np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n, np.int64)
+    k = 0
+    for yy in range(rs.size - 1):
+        for i in range(rs[yy], rs[yy + 1] - 1):
+            if match[i] >= 0 and match[i + 1] == match[i] + 1:
+                a[k], b[k], y[k], r[k] = i, match[i], yy, reg[i]
+                k += 1
+    return a[:k], b[:k], y[:k], r[:k]
+
+
+@numba.njit(cache=True, nogil=True)
 def _order_sums(wl, wr, lx, rx, a, b, y, rrs, lo_d, hi_d, ks, ra, k0, k1, sl, sr):
     # per shift k0..k1 and region, the sums of the left and right samples compared (for the gain);
     # wl, wr: _interval_samples of the two views, interval i being (a[i], partner b[i]), compared with
@@ -1021,6 +1168,7 @@ def _order_costs_kernel(wl, wr, lx, rx, a, b, y, rrs, lo_d, hi_d, ks, ra, sl, sr
         ai = a[i]
         r0, r1 = rrs[y[i]], rrs[y[i] + 1]
         for kk in range(ks.size):
+            costs[kk, i] = np.nan
             g = sr[kk, ra[i]]
             b2 = b[i] + 2 * ks[kk]
             if not (g > 0 and b2 >= r0 and b2 + 1 < r1 and lo_d <= lx[ai] - rx[b2] <= hi_d):
@@ -1039,14 +1187,13 @@ def _order_costs_kernel(wl, wr, lx, rx, a, b, y, rrs, lo_d, hi_d, ks, ra, sl, sr
 
 
 @numba.njit(cache=True, nogil=True)
-def _shift_stats(costs, i0, ra, nreg):
-    # per shift and region: the intervals costed at both that shift and the current order, and the
-    # sum and sum of squares of the cost differences
-    nk, m = costs.shape
-    cnt = np.zeros((nk, nreg))
-    s1 = np.zeros((nk, nreg))
-    s2 = np.zeros((nk, nreg))
-    for k in range(nk):
+def _shift_stats(costs, i0, ra, k0, k1, cnt, s1, s2):
+    # per shift k0..k1 and region: the intervals costed at both that shift and the current order, and
+    # the sum and sum of squares of the cost differences (cnt, s1, s2 (K, R) zeros)
+    m = costs.shape[1]
+    for k in range(k0, k1):
+        if k == i0:
+            continue  # the current order against itself: no evidence
         for i in range(m):
             if np.isfinite(costs[k, i]) and np.isfinite(costs[i0, i]):
                 d = costs[k, i] - costs[i0, i]
@@ -1065,57 +1212,66 @@ def _find(parent, a):
 
 
 @numba.njit(cache=True, nogil=True)
-def _regions_kernel(match, rows, labels, disp, hw, max_jump, order):
+def _regions_kernel(match, lx, rx, rs, widths, max_jump, order, lab_s, rows_s):
     # union-find over the two kinds of links of match_regions, then regions numbered 0..R-1 in the
-    # order of their smallest member
+    # order of their smallest member.  A union hangs the larger root under the smaller, so a root is
+    # its region's smallest member.  lab_s, rows_s: labels and rows in curve order.
     n = match.size
     parent = np.arange(n)
-    for a in range(n - 1):  # row neighbours matched to neighbouring right crossings
-        if rows[a] == rows[a + 1] and match[a] >= 0 and match[a + 1] == match[a] + 1:
-            ra, rb = _find(parent, a), _find(parent, a + 1)
-            if ra != rb:
-                parent[max(ra, rb)] = min(ra, rb)
+    for y in range(rs.size - 1):  # row neighbours matched to neighbouring right crossings
+        for a in range(rs[y], rs[y + 1] - 1):
+            if match[a] >= 0 and match[a + 1] == match[a] + 1:
+                # a + 1 is still alone and parent[a] is a's root (its run's first): the union, without finds
+                parent[a + 1] = parent[a]
     for k in range(n - 1):  # neighbours along a fringe curve without a jump
+        if lab_s[k] != lab_s[k + 1] or rows_s[k + 1] - rows_s[k] > 2:
+            continue
         s0, s1 = order[k], order[k + 1]
-        if (labels[s0] == labels[s1] and rows[s1] - rows[s0] <= 2 and match[s0] >= 0 and match[s1] >= 0
-                and abs(disp[s0] - disp[s1]) < max_jump * hw[s0]):
+        if match[s0] < 0 or match[s1] < 0:
+            continue
+        w0 = np.float64(widths[s0])
+        hw = 1.0 if w0 < 1.0 else w0  # np.maximum(widths, 1.0), NaN kept
+        if abs((lx[s0] - rx[match[s0]]) - (lx[s1] - rx[match[s1]])) < max_jump * hw:
             ra, rb = _find(parent, s0), _find(parent, s1)
             if ra != rb:
                 parent[max(ra, rb)] = min(ra, rb)
     out = np.full(n, -1, np.int64)
-    ids = np.full(n, -1, np.int64)
     r = 0
     for a in range(n):
         if match[a] < 0:
             continue
         root = _find(parent, a)
-        if ids[root] < 0:
-            ids[root] = r
+        parent[a] = root  # flat from here: a later member finds it in one step
+        if root == a:
+            out[a] = r
             r += 1
-        out[a] = ids[root]
+        else:
+            out[a] = out[root]  # root < a: numbered already
     return out
 
 
 def match_regions(left: Crossings, right: Crossings, match: np.ndarray, labels: np.ndarray,
                   widths: np.ndarray | None = None, max_jump_widths: float = 0.5,
-                  curve_order: np.ndarray | None = None) -> np.ndarray:
+                  curve_order: np.ndarray | CurveOrder | None = None) -> np.ndarray:
     """(N_left,) int64 region label of each matched left crossing (-1 where unmatched).
 
     A region is a set of matches that hold together without a fringe-order jump: neighbours on a
     row matched to neighbouring right crossings, and neighbours along a fringe curve whose
     disparities differ by less than ``max_jump_widths`` local half-periods.
-    curve_order : optional ``np.lexsort((left.rows, labels))`` when the caller has it already.
+    curve_order : optional ``np.lexsort((left.rows, labels))`` or :class:`CurveOrder` (of these labels) when the
+        caller has it.
     """
     n = len(left)
-    ok = match >= 0
-    if not ok.any():
+    match = np.asarray(match, np.int64)
+    if not (match >= 0).any():
         return np.full(n, -1, np.int64)
-    rows = left.rows
-    hw = np.maximum(local_widths(left) if widths is None else np.asarray(widths, np.float64), 1.0)
-    disp = _disparities(left.x, right.x, np.asarray(match, np.int64))
-    order = np.lexsort((rows, labels)) if curve_order is None else curve_order
-    return _regions_kernel(np.asarray(match, np.int64), rows, np.asarray(labels, np.int64), disp, hw,
-                           float(max_jump_widths), np.asarray(order, np.int64))
+    if not isinstance(curve_order, CurveOrder):
+        rows, lab = left.rows, np.asarray(labels, np.int64)
+        order = np.lexsort((rows, lab)) if curve_order is None else np.asarray(curve_order, np.int64)
+        curve_order = CurveOrder(order, lab[order], rows[order])
+    widths = local_widths(left) if widths is None else np.asarray(widths)
+    return _regions_kernel(match, left.x, right.x, left.row_start, widths, float(max_jump_widths), curve_order.order,
+                           curve_order.labels, curve_order.rows)
 
 
 def view_columns(view: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -1131,8 +1287,9 @@ def view_columns(view: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def unmatch_edge_slides(left: Crossings, right: Crossings, match: np.ndarray, labels: np.ndarray,
                         widths: np.ndarray, right_view: tuple[np.ndarray, np.ndarray],
-                        curve_order: np.ndarray | None = None, tol_periods: float = 0.25,
-                        min_share: float = 0.6, max_passes: int = 4) -> tuple[np.ndarray, int]:
+                        curve_order: np.ndarray | CurveOrder | None = None, tol_periods: float = 0.25,
+                        min_share: float = 0.6, max_passes: int = 4,
+                        regions: np.ndarray | None = None) -> tuple[np.ndarray, int]:
     """Unmatch the regions of matches that slid a whole number of fringe periods against the edge of
     the right view.  Left change-overs whose partners lie beyond that edge (the cameras toed in past
     their convergence, a wall filling the view) have no partner; a row matcher would rather pair them,
@@ -1144,74 +1301,130 @@ def unmatch_edge_slides(left: Crossings, right: Crossings, match: np.ndarray, la
 
     widths : (N_left,) local half-periods, px.  right_view : per-row (first, last) column of the right
         view (:func:`view_columns`).  min_share : share of a region's partners that must land outside.
+    regions : optional :func:`match_regions` of ``match`` (with these labels and widths) when the caller has it.
     Returns (match with those regions unmatched, number of crossings unmatched).
     """
     match = np.asarray(match, np.int64).copy()
     dropped = 0
+    # a pass unmatches whole regions, which leaves the others as they were: the regions are found once
+    # (the numbers of the dropped ones then unused)
+    reg = match_regions(left, right, match, labels, widths, curve_order=curve_order) if regions is None else regions
     # slid regions can lie side by side, each a few periods off the next: once one is unmatched, its
     # neighbours meet the region beyond it, with the summed jump
     for _ in range(max_passes):
-        match, n = _unmatch_edge_slides_once(left, right, match, labels, widths, right_view, curve_order,
-                                             tol_periods, min_share)
+        match, n = _unmatch_edge_slides_once(left, right, match, reg, widths, right_view, tol_periods, min_share)
         dropped += n
         if n == 0:
             break
+        reg = np.where(match >= 0, reg, -1)
     return match, dropped
 
 
-def _unmatch_edge_slides_once(left, right, match, labels, widths, right_view, curve_order, tol_periods, min_share):
-    reg = match_regions(left, right, match, labels, widths, curve_order=curve_order)
-    ok = np.flatnonzero(match >= 0)
-    if ok.size < 2:
-        return match, 0
-    rows = left.rows
-    disp = _disparities(left.x, right.x, match)
-    a, b = ok[:-1], ok[1:]
-    edge = (rows[a] == rows[b]) & (reg[a] != reg[b]) & (reg[a] >= 0) & (reg[b] >= 0)
-    a, b = a[edge], b[edge]
+def _unmatch_edge_slides_once(left, right, match, reg, widths, right_view, tol_periods, min_share):
+    a, b, jump = _region_boundaries(match, left.row_start, reg, left.x, right.x)  # jump: of b's region against a's
     if a.size == 0:
         return match, 0
-    jump = disp[b] - disp[a]  # of b's region against a's
     k = jump / (2.0 * np.maximum(np.asarray(widths, np.float64)[b], 1.0))
     # the local half-period is known to a few percent: over many periods the test loosens with k
     whole = (np.rint(k) != 0) & (np.abs(k - np.rint(k)) < np.maximum(tol_periods, 0.05 * np.abs(k)))
+    if not whole.any():
+        return match, 0  # no boundary jumps by whole periods: no region can have slid
     # each side of such a boundary, moved to continue the other side: the side further right on the
     # row can only have slid off the right view's right edge, the side further left off its left edge
     # (the matches keep the rows' order)
-    first, last = right_view
-    members = np.flatnonzero(reg >= 0)
-    by_reg = members[np.argsort(reg[members], kind="stable")]
-    starts = np.searchsorted(reg[by_reg], np.arange(int(reg.max()) + 2))
+    first, last = (np.asarray(v, np.float64) for v in right_view)
+    nreg = int(reg.max()) + 1
     # each region's partners' extent: a region that even moved by its largest shift stays inside the
     # narrowest of its rows of the view cannot pass (most regions; the test below loops over the rest)
-    nonempty = starts[:-1] < starts[1:]
-    x_hi, x_lo, view_hi, view_lo = (np.full(starts.size - 1, v) for v in (-np.inf, np.inf, np.inf, -np.inf))
-    at = starts[:-1][nonempty]
-    xr_sorted = right.x[match[by_reg]]
-    x_hi[nonempty] = np.maximum.reduceat(xr_sorted, at)
-    x_lo[nonempty] = np.minimum.reduceat(xr_sorted, at)
-    view_hi[nonempty] = np.minimum.reduceat(last[rows[by_reg]], at)
-    view_lo[nonempty] = np.maximum.reduceat(first[rows[by_reg]], at)
-    dropped = 0
+    x_hi, x_lo, view_hi, view_lo = _region_extents(match, left.row_start, reg, nreg, right.x, first, last)
+    sides = []
     for side_reg, shifts, beyond_right in ((reg[b][whole], jump[whole], True), (reg[a][whole], -jump[whole], False)):
-        reach = np.full(starts.size - 1, -np.inf if beyond_right else np.inf)
+        reach = np.full(nreg, -np.inf if beyond_right else np.inf)
         if beyond_right:
             np.maximum.at(reach, side_reg, shifts)
             maybe = np.flatnonzero(x_hi + reach > view_hi)
         else:
             np.minimum.at(reach, side_reg, shifts)
             maybe = np.flatnonzero(x_lo + reach < view_lo)
-        for r in maybe:
-            idx = by_reg[starts[r]:starts[r + 1]]
-            if match[idx[0]] < 0:
-                continue  # dropped from the other side already
-            moved = right.x[match[idx]] + float(np.median(shifts[side_reg == r]))
-            y = rows[idx]
-            outside = moved > last[y] + 0.5 if beyond_right else moved < first[y] - 0.5
-            if np.mean(outside) >= min_share:
-                match[idx] = -1
-                dropped += idx.size
+        sides.append((side_reg, shifts, beyond_right, maybe))
+    if not any(side[3].size for side in sides):
+        return match, 0
+    members = np.flatnonzero(reg >= 0)
+    by_reg = members[_counting_sort(reg[members], nreg)]  # np.argsort(reg[members], kind="stable")
+    starts = np.searchsorted(reg[by_reg], np.arange(nreg + 1))
+    rows = left.rows
+    dropped = 0
+    for side_reg, shifts, beyond_right, maybe in sides:
+        # each region's shifts together (their median does not depend on their order)
+        by_side = np.argsort(side_reg, kind="stable")
+        s_starts = np.searchsorted(side_reg[by_side], np.arange(nreg + 1))
+        dropped += _drop_slid(match, by_reg, starts, maybe, shifts[by_side], s_starts, beyond_right, right.x, rows,
+                              first, last, float(min_share))
     return match, dropped
+
+
+@numba.njit(cache=True, nogil=True)
+def _drop_slid(match, by_reg, starts, maybe, shifts, s_starts, beyond_right, rx, rows, first, last, min_share):
+    # each candidate region r (members by_reg[starts[r]:starts[r + 1]]), moved by the median of its
+    # boundary shifts (shifts[s_starts[r]:s_starts[r + 1]]), is unmatched when min_share of its partners
+    # land outside the view; returns the crossings unmatched
+    dropped = 0
+    for r in maybe:
+        m0, m1 = starts[r], starts[r + 1]
+        if match[by_reg[m0]] < 0:
+            continue  # dropped from the other side already
+        sh = np.sort(shifts[s_starts[r]:s_starts[r + 1]])
+        k = sh.size
+        med = sh[k // 2] if k % 2 == 1 else (sh[k // 2 - 1] + sh[k // 2]) / 2  # np.median's value
+        out = 0
+        for q in range(m0, m1):
+            i = by_reg[q]
+            moved = rx[match[i]] + med
+            y = rows[i]
+            out += moved > last[y] + 0.5 if beyond_right else moved < first[y] - 0.5
+        if out / (m1 - m0) >= min_share:
+            for q in range(m0, m1):
+                match[by_reg[q]] = -1
+            dropped += m1 - m0
+    return dropped
+
+
+@numba.njit(cache=True, nogil=True)
+def _region_boundaries(match, rs, reg, lx, rx):
+    # the matches next to each other on a row (unmatched crossings between them skipped) in two regions:
+    # (a, b, disparity of b - disparity of a)
+    n = match.size
+    a, b, jump = np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n)
+    k = 0
+    for y in range(rs.size - 1):
+        prev = -1
+        for i in range(rs[y], rs[y + 1]):
+            if match[i] < 0:
+                continue
+            if prev >= 0 and reg[prev] != reg[i]:
+                a[k], b[k] = prev, i
+                jump[k] = (lx[i] - rx[match[i]]) - (lx[prev] - rx[match[prev]])
+                k += 1
+            prev = i
+    return a[:k], b[:k], jump[:k]
+
+
+@numba.njit(cache=True, nogil=True)
+def _region_extents(match, rs, reg, nreg, rx, first, last):
+    # per region: the largest and smallest partner column, the narrowest view columns over its rows
+    x_hi, x_lo = np.full(nreg, -np.inf), np.full(nreg, np.inf)
+    view_hi, view_lo = np.full(nreg, np.inf), np.full(nreg, -np.inf)
+    for y in range(rs.size - 1):
+        for i in range(rs[y], rs[y + 1]):
+            r = reg[i]
+            if r < 0:
+                continue
+            v = rx[match[i]]
+            x_hi[r] = max(x_hi[r], v)
+            x_lo[r] = min(x_lo[r], v)
+            view_hi[r] = min(view_hi[r], last[y])
+            view_lo[r] = max(view_lo[r], first[y])
+    return x_hi, x_lo, view_hi, view_lo
 
 
 def order_samples(left: Crossings, right: Crossings, white_left: np.ndarray, white_right: np.ndarray,
@@ -1220,13 +1433,14 @@ def order_samples(left: Crossings, right: Crossings, white_left: np.ndarray, whi
     ``_ORDER_U`` of every half-period between a crossing and the next on its row (NaN after a row's
     last crossing), what :func:`correct_fringe_order` compares; they depend on no match, so a caller
     correcting twice samples once.  map_rows : optional runner of row ranges (``MapRows``)."""
-    out = []
+    out, jobs = [], []
     for c, img in ((left, white_left), (right, white_right)):
         img = np.asarray(img, np.float32)
         o = np.empty((len(c), _ORDER_U.size))
-        (map_rows or _in_turn)(lambda y0, y1, c=c, img=img, o=o: _interval_samples(img, c.x, c.row_start, _ORDER_U,
-                                                                                   y0, y1, o), _row_parts(c, map_rows))
         out.append(o)
+        jobs.append((lambda y0, y1, c=c, img=img, o=o: _interval_samples(img, c.x, c.row_start, _ORDER_U, y0, y1, o),
+                     np.diff(c.row_start) + 1))
+    _rows_of_both(map_rows, *jobs)
     return out[0], out[1]
 
 
@@ -1234,7 +1448,7 @@ def correct_fringe_order(left: Crossings, right: Crossings, match: np.ndarray, w
                          white_right: np.ndarray, labels: np.ndarray, shifts: int = 2,
                          disparity_range_px: tuple[float, float] = (-1e9, 1e9), min_intervals: int = 20,
                          z_threshold: float = 4.0, widths: np.ndarray | None = None,
-                         curve_order: np.ndarray | None = None, map_rows: MapRows | None = None,
+                         curve_order: np.ndarray | CurveOrder | None = None, map_rows: MapRows | None = None,
                          samples: tuple | None = None) -> tuple[np.ndarray, dict]:
     """Re-decide the fringe order of every region of matches from the texture of the whole region.
 
@@ -1255,24 +1469,20 @@ def correct_fringe_order(left: Crossings, right: Crossings, match: np.ndarray, w
     samples : optional :func:`order_samples` of these crossings and images (``info["samples"]`` of an
         earlier call), computed here otherwise.
     Returns (corrected match (N_left,) int64, info dict: regions, shifted (regions moved), moved (crossings
-    moved), samples (what ``samples`` takes; absent when no interval was compared)).
+    moved), region (:func:`match_regions` of the match given), samples (what ``samples`` takes; absent when
+    no interval was compared)).
     """
     match = np.asarray(match, np.int64).copy()
-    info = {"regions": 0, "shifted": 0, "moved": 0}
     reg = match_regions(left, right, match, labels, widths, curve_order=curve_order)
+    info = {"regions": 0, "shifted": 0, "moved": 0, "region": reg}
     nreg = int(reg.max()) + 1 if (reg >= 0).any() else 0
     info["regions"] = nreg
     if nreg == 0:
         return match, info
-    rows = left.rows
     rrs = right.row_start
-    ok = match >= 0
-    a = np.flatnonzero((rows[:-1] == rows[1:]) & ok[:-1] & ok[1:] & (match[1:] == match[:-1] + 1))
+    a, b, y, ra = _intervals(match, left.row_start, reg)
     if a.size == 0:
         return match, info
-    b = match[a]
-    y = rows[a]
-    ra = reg[a]
     lo_d, hi_d = disparity_range_px
     ks = np.arange(-shifts, shifts + 1)
     # samples and costs by ranges of intervals (on the caller's threads, if any), the per-region
@@ -1284,14 +1494,16 @@ def correct_fringe_order(left: Crossings, right: Crossings, match: np.ndarray, w
     sl, sr = np.zeros((ks.size, nreg)), np.zeros((ks.size, nreg))
     run(lambda k0, k1: _order_sums(wl, wr, left.x, right.x, a, b, y, rrs, lo_d, hi_d, ks, ra, k0, k1, sl, sr),
         [(0, ks.size // 2), (ks.size // 2, ks.size)] if map_rows is not None else [(0, ks.size)])
-    costs = np.full((ks.size, a.size), np.nan)
+    costs = np.empty((ks.size, a.size))  # NaN-filled by the ranges
     run(lambda i0, i1: _order_costs_kernel(wl, wr, left.x, right.x, a, b, y, rrs, lo_d, hi_d, ks, ra, sl, sr, i0, i1,
                                            costs), _split(np.ones(a.size), 2) if map_rows is not None else [(0, a.size)])
     i0 = int(np.flatnonzero(ks == 0)[0])
     shift_of = np.zeros(nreg, np.int64)
     best_mean = np.zeros(nreg)
     n_int = np.bincount(ra, minlength=nreg)
-    counts, sums, sums2 = _shift_stats(costs, i0, ra, nreg)
+    counts, sums, sums2 = (np.zeros((ks.size, nreg)) for _ in range(3))
+    run(lambda k0, k1: _shift_stats(costs, i0, ra, k0, k1, counts, sums, sums2),
+        [(0, ks.size // 2), (ks.size // 2, ks.size)] if map_rows is not None else [(0, ks.size)])
     for i, k in enumerate(ks):
         if k == 0:
             continue
@@ -1312,7 +1524,8 @@ def correct_fringe_order(left: Crossings, right: Crossings, match: np.ndarray, w
     if moved.any():
         r_idx = np.flatnonzero(moved)
         new = match[r_idx] + 2 * shift_of[reg[r_idx]]
-        inrow = (new >= rrs[rows[r_idx]]) & (new < rrs[rows[r_idx] + 1])
+        rows = left.rows[r_idx]
+        inrow = (new >= rrs[rows]) & (new < rrs[rows + 1])
         match[r_idx] = np.where(inrow, new, -1)
         info["shifted"] = int(np.count_nonzero(shift_of))
         info["moved"] = int(r_idx.size)
@@ -1451,7 +1664,8 @@ def _extend_kernel(lx, lp, lrs, rx, rp, rrs, match, prior, hw, step_tol, prior_t
 
 def extend_runs(left: Crossings, right: Crossings, match: np.ndarray, half_widths: np.ndarray, features: tuple,
                 prior_x_right: np.ndarray | None = None, disparity_range_px: tuple[float, float] = (-1e9, 1e9),
-                step_tol_widths: float = 0.75, prior_tol_widths: float = 0.9, options: MatchOptions | None = None,
+                step_tol_widths: float = _EXTEND_STEP_TOL, prior_tol_widths: float = _EXTEND_PRIOR_TOL,
+                options: MatchOptions | None = None,
                 max_cost: float = 1.6, gaps: tuple | None = None,
                 map_rows: MapRows | None = None) -> tuple[np.ndarray, int]:
     """Extend each row's runs of matches by fringe order: the crossing after a matched one is matched
@@ -1482,3 +1696,42 @@ def extend_runs(left: Crossings, right: Crossings, match: np.ndarray, half_width
                                       float(max_cost), y0, y1),
         _row_parts(left, map_rows))
     return m, int(sum(added))
+
+
+def _grow_and_extend(left: Crossings, right: Crossings, match: np.ndarray, prior: np.ndarray, hw: np.ndarray,
+                     features: tuple, gaps: tuple, o: MatchOptions, map_rows: MapRows | None) -> tuple[np.ndarray, int, int]:
+    """:func:`grow_matches` then :func:`extend_runs` as match_crossings calls them, (match, grown, extended),
+    both row by row in one pass (the matches of a row pair crossings of that row, so a row's grow and
+    extend see what the two calls would): one hand-out to ``map_rows`` and no serial bookkeeping.
+    ``hw`` >= 1 (``np.maximum(widths, 1.0)``)."""
+    _, lf, _, rf = features
+    (lgl, lgr), (rgl, rgr) = gaps
+    m = np.array(match, np.int64)
+    used = np.zeros(len(right), np.bool_)
+    lo, hi = (float(v) for v in o.disparity_range_px)
+    prior = np.asarray(prior, np.float64)
+    counts = (map_rows or _in_turn)(
+        lambda y0, y1: _grow_extend_kernel(left.x, left.polarity, left.row_start, right.x, right.polarity, right.row_start,
+                                           m, prior, hw, float(o.grow_tol_widths), lo, hi, used, lf, rf, lgl, lgr, rgl,
+                                           rgr, float(o.texture_scale), float(o.width_scale), float(o.grow_max_cost),
+                                           float(o.extend_max_cost), y0, y1),
+        _row_parts(left, map_rows))
+    return m, int(sum(c[0] for c in counts)), int(sum(c[1] for c in counts))
+
+
+@numba.njit(cache=True, nogil=True)
+def _grow_extend_kernel(lx, lp, lrs, rx, rp, rrs, match, prior, hw, grow_tol, dlo, dhi, used, lf, rf, lgl, lgr, rgl, rgr,
+                        tex_s, wid_s, grow_max, extend_max, y0, y1):
+    # rows y0..y1: the right crossings the row's matches use, then _grow_kernel and _extend_kernel on
+    # the row (with extend_runs' default tolerances)
+    grown = 0
+    extended = 0
+    for y in range(y0, y1):
+        for a in range(lrs[y], lrs[y + 1]):
+            if match[a] >= 0:
+                used[match[a]] = True
+        grown += _grow_kernel(lx, lp, lrs, rx, rp, rrs, match, prior, hw, grow_tol, dlo, dhi, used, lf, rf, lgl, lgr,
+                              rgl, rgr, tex_s, wid_s, grow_max, y, y + 1)
+        extended += _extend_kernel(lx, lp, lrs, rx, rp, rrs, match, prior, hw, _EXTEND_STEP_TOL, _EXTEND_PRIOR_TOL, dlo,
+                                   dhi, used, lf, rf, lgl, lgr, rgl, rgr, tex_s, wid_s, extend_max, y, y + 1)
+    return grown, extended
