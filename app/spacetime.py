@@ -98,6 +98,8 @@ class TemporalOptions:
         extrapolated, and at a grazing face border steeply (on the static head the HR pixels half a camera
         pixel out had 0.22 mm RMS, the border samples 0.14).  0.5 keeps the HR pixel nearest to a border
         sample beyond it (1/6 camera px out on the 1.5x grid: the border's coverage) and drops those farther.
+    merge_views : average each HR point with the other camera's HR map at its projection there, where that one
+        holds a point within the temporal gate (as the spatial cloud averages the two views).
     cpd, superres : options of the two stages.
     """
 
@@ -477,7 +479,7 @@ class TemporalFuser:
             per_px = np.nan_to_num(span, nan=0.0) / (2 * opt.fill_margin_px + 1)
             flying = nearest > c["gate"] + 1.5 * per_px
             # the splat and the prior reach half a camera pixel past the outermost samples: what they extrapolate
-            # there, at a grazing face border, is the worst of the cloud (see ``reach_px``)
+            # there, at a grazing face border, is the worst of the cloud (see ``reach_hr_px``)
             flying |= ~between_samples(uv[fin], box, gu, gv, min(opt.reach_hr_px / sr.scale, 0.5))
             valid[iv[flying], ju[flying]] = False
             keep_hr = ~flying

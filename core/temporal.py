@@ -93,9 +93,8 @@ def between_samples(uv: np.ndarray, box: tuple[int, int, int, int], gu: np.ndarr
     iu = np.clip(np.rint(uv[:, 0]).astype(np.int64) - u0, 0, w)
     iv = np.clip(np.rint(uv[:, 1]).astype(np.int64) - v0, 0, h)
     held[iv, iu] = True
-    # a gap of up to 4 pixels between held ones (two samples rounded to one pixel, a hole the prior bridges)
-    # is interpolated over, not extrapolated
-    # (padded: the closing must not grow the held pixels into the box's margin)
+    # a gap of up to 4 pixels between held ones (two samples rounded to one pixel, a hole the prior bridges) is
+    # interpolated over, not extrapolated: a closing, padded so that it cannot grow into the box's margin
     held = cv2.morphologyEx(np.pad(held, 2).view(np.uint8), cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8))[2:-2, 2:-2].view(bool)
     t = max(float(reach_px), 1e-4)
     a0 = np.floor(gu - u0 + t).astype(np.int64)
