@@ -480,7 +480,7 @@ class TemporalFuser:
             flying = nearest > c["gate"] + 1.5 * per_px
             # the splat and the prior reach half a camera pixel past the outermost samples: what they extrapolate
             # there, at a grazing face border, is the worst of the cloud (see ``reach_hr_px``)
-            flying |= ~between_samples(uv[fin], box, gu, gv, min(opt.reach_hr_px / sr.scale, 0.5))
+            flying |= ~between_samples(uv_in, box, gu, gv, min(opt.reach_hr_px / sr.scale, 0.5))
             valid[iv[flying], ju[flying]] = False
             keep_hr = ~flying
             iv, ju, gu, gv, rng_hr = iv[keep_hr], ju[keep_hr], gu[keep_hr], gv[keep_hr], rng_hr[keep_hr]
@@ -503,9 +503,14 @@ class TemporalFuser:
 
         if opt.merge_views and len(report.maps) == 2:
             # where both HR maps hold the surface, each point is averaged with the other map's (as the spatial
-            # cloud averages the two views): their errors are partly independent
+            # cloud averages the two views): their errors are partly independent.  The maps take the merged
+            # points too, so that a mesh of them is the cloud's surface
             merged = self._merge_views(cams, report, opt)
             for k, cam in enumerate(report.maps):
+                m = report.maps[cam]
+                xyz = m.xyz.copy()
+                xyz[m.valid] = merged[cam]
+                report.maps[cam] = dataclasses.replace(m, xyz=xyz)
                 out_pts[k] = merged[cam]
             lap("merge_views")
 

@@ -164,3 +164,6 @@ def test_the_two_views_are_averaged_where_both_hold_the_surface(seed):
     moved = np.linalg.norm(merged.points - alone.points, axis=1)
     assert moved.max() <= 0.5 * gate + 1e-4
     assert np.mean(moved > 0) > 0.5
+    # the fused maps (what a mesh is made of) hold the merged points too
+    hr = fuser.last.maps
+    assert np.array_equal(np.concatenate([hr[c].xyz[hr[c].valid] for c in ("left", "right")]), merged.points)
