@@ -1081,17 +1081,6 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
 _ORDER_U = np.array([0.125, 0.375, 0.625, 0.875])
 
 
-def _sample_rows(img: np.ndarray, y: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """Linear interpolation of (H, W) ``img`` along rows at integer ``y`` and float ``x`` (NaN outside)."""
-    h, w = img.shape
-    x0 = np.floor(x)
-    ok = (x0 >= 0) & (x0 < w - 1)
-    xi = np.clip(x0, 0, w - 2).astype(np.int64)
-    f = x - x0
-    v = img[y, xi] * (1.0 - f) + img[y, xi + 1] * f
-    return np.where(ok, v, np.nan)
-
-
 @numba.njit(cache=True, nogil=True)
 def _sample_row(img, y, x):
     # linear interpolation along row y (NaN off the image)
