@@ -129,7 +129,8 @@ def fringe_maps(pos: np.ndarray, neg: np.ndarray, white: np.ndarray,
         :func:`average_faint_fringes`); 0 leaves every pixel alone.
     plain_floor : with averaging, a pixel left alone whose ``Ia`` is under this gets ``Ia = 0`` (whether
         or not any pixel was faint): the averaged ones may decode below the floor that pixels decoded
-        alone need.
+        alone need.  An averaged pixel gets ``Ia = 0`` where its fringe, after the average, stands out
+        of the noise less than a pixel at this floor does alone (see :func:`fringe_contrast`).
     """
     # single-channel images go to the kernel as they are (it converts each pixel as gray() would);
     # a strided view is copied first: the kernel is several times slower on one
@@ -160,6 +161,29 @@ def _local_modulation(fm: FringeMaps) -> np.ndarray:
     return cv2.blur(half, (5, 5))
 
 
+def fringe_contrast(fm: FringeMaps, local: np.ndarray | None = None) -> float:
+    """The share of the modulation the fringes keep in ``pos - neg``: its amplitude over ``2 Ia``
+    (``sqrt(2)`` times the RMS ratio, on the well-lit pixels: local modulation over half the bright
+    end).  About 1 for sharp fringes; the optics' blur lowers it at a short period (0.2 at 4.2 px a
+    period and 1 px of blur).  NaN where too few pixels are lit.  ``local`` : ``_local_modulation(fm)``."""
+    local = _local_modulation(fm) if local is None else local
+    lit = local[::4, ::4]
+    lit = lit[lit > 0]
+    if lit.size < 100:
+        return float("nan")
+    # every 4th row and column is plenty (the local mean is smooth), each row's columns shifted by
+    # one more pixel: a fringe of any period, even 4 px, is sampled at all its phases
+    ys, xs = np.nonzero(local[::2, ::2] > 0.5 * float(np.percentile(lit, 98)))
+    if ys.size < 100:
+        return float("nan")
+    step = max(1, ys.size // 20000)
+    ys, xs = ys[::step], xs[::step]
+    ys, xs = 4 * ys, np.minimum(4 * xs + (ys & 3), fm.diff.shape[1] - 1)
+    d, m = fm.diff[ys, xs].astype(np.float64), fm.modulation[ys, xs].astype(np.float64)
+    den = 2.0 * float(np.sum(m))
+    return float(np.sqrt(2.0 * np.sum(d * d) * d.size) / den) if den > 0 else float("nan")
+
+
 def diff_noise(fm: FringeMaps, faint: tuple[float, float] = (0.01, 0.1), local: np.ndarray | None = None) -> float:
     """Noise of ``pos - neg`` (grey levels, one sigma, as the row-to-row differences of the view see
     it: a rectified view's interpolation lowers it), where the fringes are lit but faint (local
@@ -183,13 +207,14 @@ def diff_noise(fm: FringeMaps, faint: tuple[float, float] = (0.01, 0.1), local: 
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _steered_kernel(sig, jxx, jxy, faint, hy0, hx0, y0, x0, taps, use_lut, s_tab, floor, diff, sine, mod, averaged):
+def _steered_kernel(sig, jxx, jxy, faint, hy0, hx0, y0, x0, taps, use_lut, s_tab, floor, avg_floor, diff, sine, mod,
+                    averaged):
     # Every pixel of the full image: averaged[y, x] from the half-resolution ``faint`` (its box at
     # (hy0, hx0)); a faint one gets the weighted averages of the two interleaved signals sig (diff,
     # Ia; its box at (y0, x0)) along the fringe, tap t (weight taps[t]) at row y + t - r and column
     # x + slant (t - r), linear between columns, the slant -jxy / jxx at half resolution (the box's
     # grid); sin(phi) from them as the maps kernel computes it; a pixel that is not faint and under
-    # ``floor`` of Ia gets Ia = 0 (too faint to decode alone).
+    # ``floor`` of Ia gets Ia = 0 (too faint to decode alone), an averaged one under ``avg_floor`` too.
     h, w = diff.shape
     bh, bw = sig.shape[0], sig.shape[1]
     r = (taps.size - 1) // 2
@@ -232,6 +257,8 @@ def _steered_kernel(sig, jxx, jxy, faint, hy0, hx0, y0, x0, taps, use_lut, s_tab
             # as the maps kernel computes it: 2 white - pos - neg = 2 Ia, white - pos = Ia - diff / 2
             sine[y, x] = _sine_value(mv - np.float32(0.5) * dv, dv, np.float32(2.0) * mv, use_lut, s_tab) \
                 if mv > 0 else 0.0
+            if mv < avg_floor:
+                mod[y, x] = 0.0
 
 
 def average_faint_fringes(fm: FringeMaps, snr: float = 7.5, sigma_px: tuple[float, float] = (2.0, 0.7),
@@ -263,7 +290,8 @@ def _sine_table(sine_lut: tuple[np.ndarray, np.ndarray] | None) -> np.ndarray:
 
 def _average_faint(fm: FringeMaps, snr: float, sigma_px: tuple[float, float], noise: float | None,
                    s_tab: np.ndarray, use_lut: bool, in_place: bool, floor: float = 0.0) -> FringeMaps:
-    # floor : pixels left alone under it get Ia = 0 (see fringe_maps)
+    # floor : pixels left alone under it get Ia = 0 (see fringe_maps), averaged ones under the same
+    # signal to noise
     local = _local_modulation(fm)
     noise = diff_noise(fm, local=local) if noise is None else float(noise)
     if not (np.isfinite(noise) and noise > 0 and snr > 0):
@@ -301,11 +329,25 @@ def _average_faint(fm: FringeMaps, snr: float, sigma_px: tuple[float, float], no
     jxy = cv2.blur(gx * gy, (7, 7))
     r = int(np.ceil(2.5 * sy))
     taps = np.exp(-0.5 * (np.arange(-r, r + 1) / sy) ** 2).astype(np.float32)
+    # an averaged pixel decodes where its fringe stands out of the average's noise as much as a sharp
+    # one at ``floor`` stands out of one pixel's: the fringe's amplitude in pos - neg is the contrast
+    # c times 2 Ia, the average's noise one pixel's times the taps' gain.  Sharp fringes (c ~ 1) put
+    # this under the floor averaged pixels decode at anyway (0.6 against 1 grey level); a blurred
+    # 4.2 px fringe keeps c = 0.2, and the pixels it then clears lie 1.5-4 px beyond the rim or in
+    # shadow: change-overs of noise, in lines along the fringe, which the matcher slid on
+    avg_floor = 0.0
+    if floor > 0:
+        gain = float(np.sqrt(np.sum(taps.astype(np.float64) ** 2)) / np.sum(taps))
+        if sx > 0:
+            across = cv2.getGaussianKernel(2 * int(np.ceil(2.5 * sx)) + 1, sx).astype(np.float64)
+            gain *= float(np.sqrt(np.sum(across ** 2)))
+        c = fringe_contrast(fm, local)
+        avg_floor = gain * floor / min(c, 1.0) if np.isfinite(c) and c > 0 else 0.0
     diff, sine, mod = (fm.diff, fm.sine, fm.modulation) if in_place else (fm.diff.copy(), fm.sine.copy(),
                                                                           fm.modulation.copy())
     averaged = np.empty((h, w), np.bool_)
     _steered_kernel(sig, jxx, jxy, np.ascontiguousarray(faint_half[hy0:hy1, hx0:hx1]), hy0, hx0, y0, x0, taps,
-                    use_lut, s_tab, np.float32(floor), diff, sine, mod, averaged)
+                    use_lut, s_tab, np.float32(floor), np.float32(avg_floor), diff, sine, mod, averaged)
     return FringeMaps(diff=diff, sine=sine, modulation=mod, white=fm.white, averaged=averaged)
 
 
