@@ -332,7 +332,7 @@ def _next_ok(x, pol, a, b, prev_gap, gap_factor, med, ratio, mod, y, dip):
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _count_pass(q, out, x, pol, a0, n, step, y, med, gap_factor, ratio, max_steps, mod, dip, max_bend,
+def _count_pass(q, out, x, pol, a0, n, step, y, med, gap_factor, ratio, max_steps, mod, dip, max_bend, curve_q,
                 normals, q_lo, P, cam_x, B, f, cx, cy, off):
     # one direction along a row (step +1: rising columns, -1: falling).  A crossing of unknown order
     # takes the next order when it closes a half-period with the last one and the depth it implies
@@ -357,6 +357,9 @@ def _count_pass(q, out, x, pol, a0, n, step, y, med, gap_factor, ratio, max_step
             prev_gap = abs(x[ap] - x[app])
             ok = _next_ok(x, pol, ap, a, prev_gap, gap_factor, med, ratio, mod, y, dip)
             qn = out[kp] + step
+            # the matched members of its fringe curve name another order: the count ran across a jump
+            if ok and np.isfinite(curve_q[a]) and curve_q[a] != qn:
+                ok = False
             if ok:
                 dn = _order_disparity(qn, x[a], y, normals, q_lo, P, cam_x, B, f, cx, cy, off)
                 dp = _order_disparity(out[kp], x[ap], y, normals, q_lo, P, cam_x, B, f, cx, cy, off)
@@ -376,8 +379,8 @@ def _count_pass(q, out, x, pol, a0, n, step, y, med, gap_factor, ratio, max_step
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _propagate_kernel(q, x, pol, rs, gap_factor, ratio, max_steps, mod, dip, max_bend, normals, q_lo, P, cam_x, B,
-                      f, cx, cy, off):
+def _propagate_kernel(q, x, pol, rs, gap_factor, ratio, max_steps, mod, dip, max_bend, curve_q, normals, q_lo, P,
+                      cam_x, B, f, cx, cy, off):
     # both directions must agree where both count
     h = rs.size - 1
     for y in range(h):
@@ -391,9 +394,9 @@ def _propagate_kernel(q, x, pol, rs, gap_factor, ratio, max_steps, mod, dip, max
         med = np.median(gaps)
         fwd = np.full(n, np.nan)
         bwd = np.full(n, np.nan)
-        _count_pass(q, fwd, x, pol, a0, n, 1, y, med, gap_factor, ratio, max_steps, mod, dip, max_bend,
+        _count_pass(q, fwd, x, pol, a0, n, 1, y, med, gap_factor, ratio, max_steps, mod, dip, max_bend, curve_q,
                     normals, q_lo, P, cam_x, B, f, cx, cy, off)
-        _count_pass(q, bwd, x, pol, a0, n, -1, y, med, gap_factor, ratio, max_steps, mod, dip, max_bend,
+        _count_pass(q, bwd, x, pol, a0, n, -1, y, med, gap_factor, ratio, max_steps, mod, dip, max_bend, curve_q,
                     normals, q_lo, P, cam_x, B, f, cx, cy, off)
         for k in range(n):
             a = a0 + k
@@ -425,6 +428,10 @@ def crossing_orders(model: ProjectorModel, points: np.ndarray, crossings: Crossi
     within ``max_gap_ratio`` of the one before; the modulation between them nowhere under ``min_dip``
     of its highest there; the disparity's slope along the row changing by at most ``max_bend`` px per
     px), then take the order their fringe curve (``labels``, optional) agrees on, then count again.
+    A count that runs across a jump in depth (onto a surface only this camera sees) is caught two ways:
+    it stops at a crossing whose curve's matched members agree on another order, and a curve gives none
+    of its members an order when one of them would lie below its row's known order before it or above
+    the one after (along a rectified row the orders only grow).
     """
     pts = np.asarray(points, np.float64)
     if pts.shape != (len(crossings), 3):
@@ -448,33 +455,71 @@ def crossing_orders(model: ProjectorModel, points: np.ndarray, crossings: Crossi
         return q
     q_lo = int(fin.min()) - max_steps - 1
     normals = _normal_table(model, q_lo, int(fin.max()) + max_steps + 1)
-    args = (np.asarray(crossings.x, np.float64), np.asarray(crossings.polarity, np.int8),
-            np.asarray(crossings.row_start, np.int64), float(max_gap_factor), float(max_gap_ratio),
-            int(max_steps), np.ascontiguousarray(modulation, np.float32), float(min_dip), float(max_bend),
-            normals, q_lo, np.asarray(model.point, np.float64), *view.args())
-    q = _propagate_kernel(q, *args)
+    lab = None
     if labels is not None and len(labels) == len(q):
         lab = np.asarray(labels, np.int64)
         if lab.size and (lab.min() < 0 or lab.max() >= 4 * lab.size + 64):
             lab = np.unique(lab, return_inverse=True)[1].reshape(-1)
-        if _curve_orders_kernel(q, lab, int(lab.max()) + 1 if lab.size else 0):
+    n_lab = int(lab.max()) + 1 if lab is not None and lab.size else 0
+    # the order each crossing's curve names where its matched members agree (NaN elsewhere)
+    curve_q = _curve_seed_orders(q, lab, n_lab) if lab is not None else np.full(len(q), np.nan)
+    args = (np.asarray(crossings.x, np.float64), np.asarray(crossings.polarity, np.int8),
+            np.asarray(crossings.row_start, np.int64), float(max_gap_factor), float(max_gap_ratio),
+            int(max_steps), np.ascontiguousarray(modulation, np.float32), float(min_dip), float(max_bend), curve_q,
+            normals, q_lo, np.asarray(model.point, np.float64), *view.args())
+    q = _propagate_kernel(q, *args)
+    if lab is not None:
+        if _curve_orders_kernel(q, lab, n_lab, np.asarray(crossings.row_start, np.int64)):
             q = _propagate_kernel(q, *args)
     return q
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _curve_orders_kernel(q, lab, n_lab):
-    # a curve gives its order to its unknown members where all its known members agree
+def _curve_seed_orders(q, lab, n_lab):
+    # per crossing, the order its curve's known members agree on, NaN where none or they differ
     lo = np.full(n_lab, np.inf)
     hi = np.full(n_lab, -np.inf)
     for i in range(q.size):
         if np.isfinite(q[i]):
             lo[lab[i]] = min(lo[lab[i]], q[i])
             hi[lab[i]] = max(hi[lab[i]], q[i])
+    out = np.full(q.size, np.nan)
+    for i in range(q.size):
+        if lo[lab[i]] == hi[lab[i]]:
+            out[i] = lo[lab[i]]
+    return out
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _curve_orders_kernel(q, lab, n_lab, rs):
+    # a curve gives its order to its unknown members where all its known members agree, and none of
+    # them would break the order of its row (a known order above it before it, or below it after it):
+    # such a curve, or a count it rests on, ran across a jump in depth.  An equal order is let be (a
+    # fringe's change-over found twice)
+    lo = np.full(n_lab, np.inf)
+    hi = np.full(n_lab, -np.inf)
+    for i in range(q.size):
+        if np.isfinite(q[i]):
+            lo[lab[i]] = min(lo[lab[i]], q[i])
+            hi[lab[i]] = max(hi[lab[i]], q[i])
+    veto = np.zeros(n_lab, np.bool_)
+    for y in range(rs.size - 1):
+        prev = np.nan
+        for i in range(rs[y], rs[y + 1]):
+            if np.isfinite(q[i]):
+                prev = q[i]
+            elif lo[lab[i]] == hi[lab[i]] and lo[lab[i]] < prev:
+                veto[lab[i]] = True
+        nxt = np.nan
+        for i in range(rs[y + 1] - 1, rs[y] - 1, -1):
+            if np.isfinite(q[i]):
+                nxt = q[i]
+            elif lo[lab[i]] == hi[lab[i]] and lo[lab[i]] > nxt:
+                veto[lab[i]] = True
     filled = False
     for i in range(q.size):
         c = lab[i]
-        if not np.isfinite(q[i]) and np.isfinite(lo[c]) and lo[c] == hi[c]:
+        if not np.isfinite(q[i]) and np.isfinite(lo[c]) and lo[c] == hi[c] and not veto[c]:
             q[i] = lo[c]
             filled = True
     return filled
