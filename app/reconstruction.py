@@ -18,7 +18,7 @@ from typing import TypeVar
 import cv2
 import numpy as np
 
-from .core.axis import ProjectorAxis, estimate_axis, link_fringe_curves
+from .core.axis import ProjectorAxis, estimate_axis, flat_scene, link_fringe_curves
 from .core.dense import DenseOptions, HalfPeriodPhase, half_period_phase, match_dense, smooth_disparity
 from .core.fringes import Crossings, find_crossings, fringe_maps, sine_lut_from_response
 from .core.fusion import attached, fuse_maps, left_right_consistent, remove_outliers, scattered
@@ -431,7 +431,7 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
         axis_labels = labels if plain["left"].all() else _subset_labels(cross["left"], plain["left"])
         axis_pts = np.where(fit_ok[:, None], sparse_all, np.nan)
         axis = estimate_axis(axis_pts, axis_labels, min_extent_mm=max(5.0, 0.02 * float(np.ptp(sparse[:, 1]))))
-        if axis is None:
+        if axis is None and not flat_scene(axis_pts):  # a flat scene cannot fix it: nothing is wrong
             warnings.append(f"frame {frame.index}: projector axis not estimated (too few fringe planes)")
         clock.lap("axis")
         # --- the projector's fringe planes, and every change-over's fringe order (counted along the rows

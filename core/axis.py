@@ -189,13 +189,35 @@ def _compact_ids(labels: np.ndarray) -> tuple[np.ndarray, int]:
     return inv.reshape(-1).astype(np.int64), int(uniq.size)
 
 
+def flat_scene(points: np.ndarray, min_relief: float = 0.02, max_points: int = 20000) -> bool:
+    """Whether the points lie on one plane: 90% of them within ``min_relief`` times the scene's
+    extent (RMS, its second largest direction) of a plane fitted robustly (a few stray matches
+    tens of mm off do not make a wall curved).  points : (N, 3), NaN rows ignored."""
+    pts = np.asarray(points, np.float64)
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    if len(pts) < 10:
+        return False
+    pts = pts[:: max(1, len(pts) // max_points)]
+    keep = np.ones(len(pts), bool)
+    for _ in range(4):  # refit on the points near the last plane
+        c = pts[keep].mean(axis=0)
+        ev, vec = np.linalg.eigh(np.cov((pts[keep] - c).T))
+        dist = np.abs((pts - c) @ vec[:, 0])
+        keep = dist <= 3.0 * np.median(dist[keep]) + 1e-9
+        if keep.sum() < 10:
+            return False
+    return bool(np.percentile(dist, 90) < min_relief * np.sqrt(max(ev[1], 0.0)))
+
+
 def estimate_axis(points: np.ndarray, labels: np.ndarray, min_points: int = 30,
-                  max_plane_rms_mm: float = 0.5, min_extent_mm: float = 20.0) -> ProjectorAxis | None:
+                  max_plane_rms_mm: float = 0.5, min_extent_mm: float = 20.0,
+                  min_relief: float = 0.02) -> ProjectorAxis | None:
     """Fit a plane to every fringe curve and intersect them all in one line.
 
     points : (N, 3) sparse points, mm (NaN rows ignored).  labels : (N,) curve label of each point.
     A curve is used when it has ``min_points`` points spanning ``min_extent_mm`` and its plane fits
-    within ``max_plane_rms_mm``.  Returns None when fewer than 3 planes qualify.
+    within ``max_plane_rms_mm``.  Returns None when fewer than 3 planes qualify, or when the scene is
+    flat (:func:`flat_scene` with ``min_relief``), which does not fix the axis.
     """
     pts = np.ascontiguousarray(points, np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3 or np.shape(labels) != (pts.shape[0],):
@@ -203,6 +225,10 @@ def estimate_axis(points: np.ndarray, labels: np.ndarray, min_points: int = 30,
     ids, n_ids = _compact_ids(labels)
     n_finite = _finite_counts(pts, ids, n_ids)
     if n_finite.sum() < min_points * 3:
+        return None
+    if flat_scene(pts, min_relief):
+        # every fringe curve on a flat scene is a line on it, and a fan of planes holds each line:
+        # their intersection is the noise's
         return None
     # only the curves with enough points get moments (there are hundreds among tens of thousands)
     big = n_finite >= min_points

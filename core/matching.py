@@ -8,6 +8,7 @@ left unmatched (occluded, out of view, or a false crossing) costs a fixed occlus
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -95,7 +96,13 @@ class MatchOptions:
     order_correction : re-decide each region's fringe order from the texture of the whole region
         (:func:`correct_fringe_order`).  order_z_threshold : standard errors its evidence must reach.
     edge_slides : unmatch regions that slid whole periods against the edge of the right view
-        (:func:`unmatch_edge_slides`).
+        (:func:`unmatch_edge_slides`); with ``beyond_view`` also the matches that a run on their row
+        puts beyond that edge (:func:`unmatch_beyond_view`).
+    wide_order_search : the order corrections of the row passes and of the grown matches weigh every
+        shift by whole periods that stays on the rows, not only the near ones: a large surface of smooth
+        texture, or one only partly in the other view, can slide by tens of periods as a whole.  A
+        region moves to a far order when its evidence there covers ``wide_min_share`` of its
+        half-periods and its mean cost drops below ``wide_cost_ratio`` of the current order's.
     grow_passes : extra passes that match what is left unmatched to the right crossing its matched
         neighbours along the fringe curve (within ``grow_rows_radius`` rows) predict, so steep bumps
         (a nose) that the long-curve prior of the row matcher misses are not lost.  Each pass also
@@ -113,6 +120,10 @@ class MatchOptions:
     order_correction: bool = True
     order_z_threshold: float = 4.0
     edge_slides: bool = True
+    beyond_view: bool = True
+    wide_order_search: bool = True
+    wide_min_share: float = 0.2
+    wide_cost_ratio: float = 0.7
     grow_passes: int = 6
     grow_rows_radius: int = 6
     grow_tol_widths: float = 0.3
@@ -999,6 +1010,13 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
     (labels, curves), gaps = _together(map_rows, fringe_curves, lambda: (log_side_gaps(left), log_side_gaps(right)))
     o1 = dataclasses.replace(o, texture_scale=o.coarse_texture_scale)
     m1 = match_rows(left, right, white_left, white_right, o1, rows=coarse, features=feats, gaps=gaps, map_rows=map_rows)
+    samples = None  # the white samples the order corrections compare (they depend on no match)
+    # a wide order search: every shift that keeps a row's partners on the row (a row's crossings / 2
+    # periods), moving a region far only by a clear margin, on a fifth of its half-periods (the rest
+    # can lie beyond the view at the right order).  Not on the coarse rows: their regions are single
+    # rows' runs, too little texture to tell a far order from chance (a sphere at 4 px a period slid)
+    wide = dict(shifts=int(np.max(np.diff(right.row_start))) // 2 + 1, min_share=o.wide_min_share,
+                max_cost_ratio=o.wide_cost_ratio) if o.wide_order_search else {}
     if (m1 >= 0).sum() < 20:
         feats = crossing_features(left, right, white_left, white_right, masks, widths=(feats[0], feats[2]),
                                   map_rows=map_rows)
@@ -1026,12 +1044,14 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
     o2 = dataclasses.replace(o, edge_skip_fraction=1.0)
     m2 = match_rows(left, right, white_left, white_right, o2, prior_x_right=prior, disparity_window_px=(lo, hi),
                     features=near, gaps=gaps, map_rows=map_rows)
-    samples = None  # the white samples both order corrections compare (they depend on no match)
     if o.order_correction:
         m2, info = correct_fringe_order(left, right, m2, white_left, white_right, labels,
                                         disparity_range_px=o.disparity_range_px, z_threshold=o.order_z_threshold,
-                                        widths=feats[0], curve_order=curves, map_rows=map_rows)
+                                        widths=feats[0], curve_order=curves, map_rows=map_rows, samples=samples,
+                                        **wide)
         samples = info.get("samples")
+        if not info["far"]:
+            wide = {}  # no region had slid far: growing from the row matches, which hold none, slides near
     row_matches = m2.copy()
     # the long-curve prior cannot follow a steep bump (a nose sticks out by several half-periods of
     # disparity from the rest of its fringe): grow the matches from close neighbours along the curve
@@ -1058,13 +1078,16 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
     if o.order_correction and o.grow_passes > 0:
         m2, info = correct_fringe_order(left, right, m2, white_left, white_right, labels,
                                         disparity_range_px=o.disparity_range_px, z_threshold=o.order_z_threshold,
-                                        widths=feats[0], curve_order=curves, map_rows=map_rows, samples=samples)
+                                        widths=feats[0], curve_order=curves, map_rows=map_rows, samples=samples,
+                                        **wide)
         regions = info["region"] if info["moved"] == 0 else None  # nothing moved: the same matches
     if o.edge_slides:
         if right_view is None:
             hr, wr = np.asarray(white_right).shape[:2]
             right_view = (np.zeros(hr), np.full(hr, wr - 1.0))
         m2, _ = unmatch_edge_slides(left, right, m2, labels, feats[0], right_view, curve_order=curves, regions=regions)
+        if o.beyond_view:
+            m2, _ = unmatch_beyond_view(left, right, m2, feats[0], right_view)
     prior2 = disparity_prior(left, right, m2, labels, cols_radius_widths=0.75, widths=feats[0], need=m2 >= 0,
                              curve_order=curves, map_rows=map_rows)
     ok = m2 >= 0
@@ -1077,6 +1100,10 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
     return m2
 
 
+# order shifts a correction always weighs on every half-period (a wider search screens first), and
+# the share of a region's half-periods the evidence for one of them must cover
+_LOCAL_SHIFTS = 2
+_NEAR_SHARE = 0.5
 # positions within a half-period at which the white images are compared (fractions of the gap)
 _ORDER_U = np.array([0.125, 0.375, 0.625, 0.875])
 
@@ -1176,9 +1203,10 @@ def _order_costs_kernel(wl, wr, lx, rx, a, b, y, rrs, lo_d, hi_d, ks, ra, sl, sr
 
 
 @numba.njit(cache=True, nogil=True)
-def _shift_stats(costs, i0, ra, k0, k1, cnt, s1, s2):
-    # per shift k0..k1 and region: the intervals costed at both that shift and the current order, and
-    # the sum and sum of squares of the cost differences (cnt, s1, s2 (K, R) zeros)
+def _shift_stats(costs, i0, ra, k0, k1, cnt, s1, s2, s0):
+    # per shift k0..k1 and region: the intervals costed at both that shift and the current order, the
+    # sum and sum of squares of the cost differences, and the sum of the current order's costs
+    # (cnt, s1, s2, s0 (K, R) zeros)
     m = costs.shape[1]
     for k in range(k0, k1):
         if k == i0:
@@ -1189,7 +1217,8 @@ def _shift_stats(costs, i0, ra, k0, k1, cnt, s1, s2):
                 cnt[k, ra[i]] += 1.0
                 s1[k, ra[i]] += d
                 s2[k, ra[i]] += d * d
-    return cnt, s1, s2
+                s0[k, ra[i]] += costs[i0, i]
+    return cnt, s1, s2, s0
 
 
 @numba.njit(cache=True, nogil=True)
@@ -1307,6 +1336,75 @@ def unmatch_edge_slides(left: Crossings, right: Crossings, match: np.ndarray, la
             break
         reg = np.where(match >= 0, reg, -1)
     return match, dropped
+
+
+def unmatch_beyond_view(left: Crossings, right: Crossings, match: np.ndarray, widths: np.ndarray,
+                        right_view: tuple[np.ndarray, np.ndarray], min_run: int = 5,
+                        tol_periods: float = 0.25) -> tuple[np.ndarray, int]:
+    """Unmatch the change-overs that a run of matches on their row says are out of the right view.
+
+    A run (row neighbours whose disparities differ by less than a local half-period, at least
+    ``min_run`` long) continued along its row at its last disparity tells where the surface's next
+    change-overs land in the right image.  Where that is beyond the right view's edge (the side the
+    row continues to), a match further along the row that jumps from the run by a whole number of
+    fringe periods is a left change-over with no partner, paired periods off with one in view (the
+    row passes and the growing along the curves would rather pair it than leave it); a real depth edge
+    jumps by whole periods only by chance.  :func:`unmatch_edge_slides` removes whole regions that slid
+    so; this removes what is left of them on rows the run reaches.
+
+    widths : (N_left,) local half-periods, px.  right_view : per-row (first, last) column of the right
+        view (:func:`view_columns`).
+    Returns (match with those unmatched, number unmatched).
+    """
+    match = np.asarray(match, np.int64).copy()
+    first, last = (np.asarray(v, np.float64) for v in right_view)
+    drop = np.zeros(match.size, np.bool_)
+    _beyond_view_kernel(match, left.x, right.x, left.row_start, np.asarray(widths, np.float64), first, last,
+                        int(min_run), float(tol_periods), drop)
+    match[drop] = -1
+    return match, int(np.count_nonzero(drop))
+
+
+@numba.njit(cache=True, nogil=True)
+def _beyond_view_kernel(match, lx, rx, rs, widths, first, last, min_run, tol, drop):
+    for y in range(rs.size - 1):
+        a0, a1 = rs[y], rs[y + 1]
+        idx = np.empty(a1 - a0, np.int64)
+        n = 0
+        for i in range(a0, a1):
+            if match[i] >= 0:
+                idx[n] = i
+                n += 1
+        if n < min_run + 1:
+            continue
+        d = np.empty(n)
+        run = np.zeros(n, np.int64)
+        for q in range(n):
+            d[q] = lx[idx[q]] - rx[match[idx[q]]]
+            if q > 0:
+                w = widths[idx[q]]
+                hw = 1.0 if not (w >= 1.0) else w
+                run[q] = run[q - 1] + (1 if abs(d[q] - d[q - 1]) >= hw else 0)
+        size = np.zeros(run[n - 1] + 1, np.int64)
+        for q in range(n):
+            size[run[q]] += 1
+        for forward in (True, False):
+            anchor = -1
+            for t in range(n):
+                q = t if forward else n - 1 - t
+                i = idx[q]
+                w = widths[i]
+                hw = 1.0 if not (w >= 1.0) else w
+                if anchor >= 0 and run[q] != run[anchor]:
+                    pred = lx[i] - d[anchor]
+                    out = pred > last[y] + hw if forward else pred < first[y] - hw
+                    k = (d[q] - d[anchor]) / (2.0 * hw)
+                    rk = np.rint(k)
+                    if out and rk != 0 and abs(k - rk) < max(tol, 0.05 * abs(k)):
+                        drop[i] = True
+                        continue
+                if size[run[q]] >= min_run and not drop[i]:
+                    anchor = q
 
 
 def _unmatch_edge_slides_once(left, right, match, reg, widths, right_view, tol_periods, min_share):
@@ -1438,7 +1536,8 @@ def correct_fringe_order(left: Crossings, right: Crossings, match: np.ndarray, w
                          disparity_range_px: tuple[float, float] = (-1e9, 1e9), min_intervals: int = 20,
                          z_threshold: float = 4.0, widths: np.ndarray | None = None,
                          curve_order: np.ndarray | CurveOrder | None = None, map_rows: MapRows | None = None,
-                         samples: tuple | None = None) -> tuple[np.ndarray, dict]:
+                         samples: tuple | None = None, min_share: float = 0.5,
+                         max_cost_ratio: float = 1.0, screen_stride: int = 8) -> tuple[np.ndarray, dict]:
     """Re-decide the fringe order of every region of matches from the texture of the whole region.
 
     A fringe cannot be told from the one a period away by the fringes themselves; a row matcher
@@ -1457,13 +1556,21 @@ def correct_fringe_order(left: Crossings, right: Crossings, match: np.ndarray, w
     curve_order : as in :func:`match_regions`.  map_rows : optional runner of ranges of intervals (``MapRows``).
     samples : optional :func:`order_samples` of these crossings and images (``info["samples"]`` of an
         earlier call), computed here otherwise.
-    Returns (corrected match (N_left,) int64, info dict: regions, shifted (regions moved), moved (crossings
-    moved), region (:func:`match_regions` of the match given), samples (what ``samples`` takes; absent when
-    no interval was compared)).
+    min_share : share of a region's half-periods the evidence for an order more than 2 fringes away
+        must cover (a nearer one: half).
+    max_cost_ratio : below 1, an order more than 2 fringes away must also bring the region's mean cost
+        under this fraction of the current order's (a wide search weighs many orders: it moves a region
+        far only by a clear margin).
+    screen_stride : with ``shifts`` beyond 2, every shift is first weighed on every ``screen_stride``-th
+        half-period (at looser thresholds), and the decision on all of them is between the near shifts
+        and those some region preferred there.
+    Returns (corrected match (N_left,) int64, info dict: regions, shifted (regions moved), far (of them, by
+    more than 2 fringes), moved (crossings moved), region (:func:`match_regions` of the match given),
+    samples (what ``samples`` takes; absent when no interval was compared)).
     """
     match = np.asarray(match, np.int64).copy()
     reg = match_regions(left, right, match, labels, widths, curve_order=curve_order)
-    info = {"regions": 0, "shifted": 0, "moved": 0, "region": reg}
+    info = {"regions": 0, "shifted": 0, "moved": 0, "far": 0, "region": reg}
     nreg = int(reg.max()) + 1 if (reg >= 0).any() else 0
     info["regions"] = nreg
     if nreg == 0:
@@ -1472,43 +1579,20 @@ def correct_fringe_order(left: Crossings, right: Crossings, match: np.ndarray, w
     a, b, y, ra = _intervals(match, left.row_start, reg)
     if a.size == 0:
         return match, info
-    lo_d, hi_d = disparity_range_px
-    ks = np.arange(-shifts, shifts + 1)
-    # samples and costs by ranges of intervals (on the caller's threads, if any), the per-region
-    # gains in between from all of them in order (the same sums either way)
-    run = map_rows or _in_turn
+    lo_d, hi_d = float(disparity_range_px[0]), float(disparity_range_px[1])
     wl, wr = samples if samples is not None else order_samples(left, right, white_left, white_right, map_rows)
     info["samples"] = (wl, wr)
-    lo_d, hi_d = float(lo_d), float(hi_d)
-    sl, sr = np.zeros((ks.size, nreg)), np.zeros((ks.size, nreg))
-    run(lambda k0, k1: _order_sums(wl, wr, left.x, right.x, a, b, y, rrs, lo_d, hi_d, ks, ra, k0, k1, sl, sr),
-        [(0, ks.size // 2), (ks.size // 2, ks.size)] if map_rows is not None else [(0, ks.size)])
-    costs = np.empty((ks.size, a.size))  # NaN-filled by the ranges
-    run(lambda i0, i1: _order_costs_kernel(wl, wr, left.x, right.x, a, b, y, rrs, lo_d, hi_d, ks, ra, sl, sr, i0, i1,
-                                           costs), _split(np.ones(a.size), 2) if map_rows is not None else [(0, a.size)])
-    i0 = int(np.flatnonzero(ks == 0)[0])
-    shift_of = np.zeros(nreg, np.int64)
-    best_mean = np.zeros(nreg)
-    n_int = np.bincount(ra, minlength=nreg)
-    counts, sums, sums2 = (np.zeros((ks.size, nreg)) for _ in range(3))
-    run(lambda k0, k1: _shift_stats(costs, i0, ra, k0, k1, counts, sums, sums2),
-        [(0, ks.size // 2), (ks.size // 2, ks.size)] if map_rows is not None else [(0, ks.size)])
-    for i, k in enumerate(ks):
-        if k == 0:
-            continue
-        cnt, s1, s2 = counts[i], sums[i], sums2[i]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            mean = s1 / cnt
-            var = np.maximum(s2 / cnt - mean ** 2, 1e-12)
-            z = mean / np.sqrt(var / np.maximum(cnt - 1, 1))
-        # enough paired evidence (most of the region's half-periods) and clearly better
-        cand = (cnt >= min_intervals) & (cnt >= 0.5 * n_int) & (z < -z_threshold)
-        if not cand.any():
-            continue
-        # keep the best order per region (most negative mean difference to the current one)
-        better = cand & (mean < best_mean)
-        shift_of[better] = k
-        best_mean[better] = mean[better]
+    ks = np.arange(-shifts, shifts + 1)
+    decide = functools.partial(_order_shifts, wl, wr, left, right, lo_d, hi_d, nreg, map_rows=map_rows,
+                               min_share=min_share, max_cost_ratio=max_cost_ratio)
+    if shifts > _LOCAL_SHIFTS and screen_stride > 1:
+        # a wide search screens every screen_stride-th half-period at every shift, at lower thresholds,
+        # then decides between the shifts some region preferred there and the near ones on all of them
+        pick = slice(None, None, screen_stride)
+        cheap = decide(ks, a[pick], b[pick], y[pick], ra[pick], max(3, min_intervals // screen_stride),
+                       z_threshold / np.sqrt(screen_stride), screen=True)
+        ks = np.union1d(np.arange(-_LOCAL_SHIFTS, _LOCAL_SHIFTS + 1), cheap[cheap != 0])
+    shift_of = decide(ks, a, b, y, ra, min_intervals, z_threshold)
     moved = (reg >= 0) & (shift_of[np.maximum(reg, 0)] != 0)
     if moved.any():
         r_idx = np.flatnonzero(moved)
@@ -1517,6 +1601,7 @@ def correct_fringe_order(left: Crossings, right: Crossings, match: np.ndarray, w
         inrow = (new >= rrs[rows]) & (new < rrs[rows + 1])
         match[r_idx] = np.where(inrow, new, -1)
         info["shifted"] = int(np.count_nonzero(shift_of))
+        info["far"] = int(np.count_nonzero(np.abs(shift_of) > _LOCAL_SHIFTS))
         info["moved"] = int(r_idx.size)
         # a right crossing claimed twice (a moved region now overlaps its neighbour) is ambiguous
         okm = match >= 0
@@ -1524,6 +1609,51 @@ def correct_fringe_order(left: Crossings, right: Crossings, match: np.ndarray, w
         dup = okm & (cnt[np.maximum(match, 0)] > 1)
         match[dup] = -1
     return match, info
+
+
+def _order_shifts(wl, wr, left, right, lo_d, hi_d, nreg, ks, a, b, y, ra, min_intervals, z_threshold, map_rows=None,
+                  min_share=_NEAR_SHARE, max_cost_ratio=1.0, screen=False):
+    # correct_fringe_order's decision: per region, the shift among ks (0 = keep) whose paired interval
+    # costs beat the current order's by z_threshold standard errors, over at least half the region's
+    # intervals (a far shift, beyond _LOCAL_SHIFTS: min_share of them, and by a mean below
+    # max_cost_ratio of the current cost; looser when screening)
+    # samples and costs by ranges of intervals (on the caller's threads, if any), the per-region
+    # gains in between from all of them in order (the same sums either way)
+    run = map_rows or _in_turn
+    rrs = right.row_start
+    halves = [(0, ks.size // 2), (ks.size // 2, ks.size)] if map_rows is not None else [(0, ks.size)]
+    sl, sr = np.zeros((ks.size, nreg)), np.zeros((ks.size, nreg))
+    run(lambda k0, k1: _order_sums(wl, wr, left.x, right.x, a, b, y, rrs, lo_d, hi_d, ks, ra, k0, k1, sl, sr), halves)
+    costs = np.empty((ks.size, a.size))  # NaN-filled by the ranges
+    run(lambda i0, i1: _order_costs_kernel(wl, wr, left.x, right.x, a, b, y, rrs, lo_d, hi_d, ks, ra, sl, sr, i0, i1,
+                                           costs), _split(np.ones(a.size), 2) if map_rows is not None else [(0, a.size)])
+    i0 = int(np.flatnonzero(ks == 0)[0])
+    shift_of = np.zeros(nreg, np.int64)
+    best_mean = np.zeros(nreg)
+    n_int = np.bincount(ra, minlength=nreg)
+    counts, sums, sums2, base = (np.zeros((ks.size, nreg)) for _ in range(4))
+    run(lambda k0, k1: _shift_stats(costs, i0, ra, k0, k1, counts, sums, sums2, base), halves)
+    ratio = min(1.0, max_cost_ratio + 0.15) if screen else max_cost_ratio
+    for i, k in enumerate(ks):
+        if k == 0:
+            continue
+        far = abs(k) > _LOCAL_SHIFTS  # the near shifts weigh as in a near search
+        cnt, s1, s2 = counts[i], sums[i], sums2[i]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mean = s1 / cnt
+            var = np.maximum(s2 / cnt - mean ** 2, 1e-12)
+            z = mean / np.sqrt(var / np.maximum(cnt - 1, 1))
+            # enough paired evidence (most of the region's half-periods) and clearly better
+            cand = (cnt >= min_intervals) & (cnt >= (min_share if far else _NEAR_SHARE) * n_int) & (z < -z_threshold)
+            if far and ratio < 1.0:
+                cand &= mean < -(1.0 - ratio) * base[i] / cnt
+        if not cand.any():
+            continue
+        # keep the best order per region (most negative mean difference to the current one)
+        better = cand & (mean < best_mean)
+        shift_of[better] = k
+        best_mean[better] = mean[better]
+    return shift_of
 
 
 @numba.njit(cache=True, nogil=True)

@@ -55,3 +55,35 @@ def test_axis_in_a_narrow_fan_with_stray_curves(seed):
     # the clean fan gives the same answer
     pts0, labels0 = _fan(np.random.default_rng(seed + 10), d_true, p_true)
     assert estimate_axis(pts0, labels0).angle_to(d_true) < 1e-3
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_flat_scene_fixes_no_axis(seed):
+    # a wall: every fringe curve is a straight line on it, and each lies in a whole fan of planes,
+    # so the axis they would give is the noise's.  1% stray matches 50-300 mm off do not make it curved
+    from fringescan.core.axis import flat_scene
+
+    rng = np.random.default_rng(seed)
+    n = np.array([0.3 * rng.uniform(-1, 1), 0.2 * rng.uniform(-1, 1), -1.0])
+    n /= np.linalg.norm(n)
+    u = np.cross(n, [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(n, u)
+    centre = np.array([rng.uniform(-50, 50), 0.0, rng.uniform(600, 900)])
+    pts, labels = [], []
+    for k, a in enumerate(np.linspace(-100, 100, 60)):  # 60 fringe lines across the wall
+        b = rng.uniform(-75, 75, 200)
+        X = centre + np.outer(np.full(200, a) + 0.05 * b, u) + np.outer(b, v)
+        X += rng.normal(0, 0.05, (200, 3)) + np.outer(rng.normal(0, 0.15, 200), [0, 0, 1.0])  # depth noise
+        pts.append(X)
+        labels.append(np.full(200, k))
+    pts, labels = np.concatenate(pts), np.concatenate(labels)
+    stray = rng.choice(len(pts), len(pts) // 100, replace=False)
+    pts[stray] += np.outer(rng.uniform(50, 300, stray.size) * rng.choice([-1, 1], stray.size), n)
+    assert flat_scene(pts)
+    assert estimate_axis(pts, labels) is None
+    # the curves of a bulging, face-like surface are not flat, and give their axis
+    d_true = np.array([0.04, 1.0, -0.11]) / np.linalg.norm([0.04, 1.0, -0.11])
+    fan, fan_labels = _fan(rng, d_true, np.array([90.0, -2.0, 20.0]))
+    assert not flat_scene(fan)
+    assert estimate_axis(fan, fan_labels) is not None

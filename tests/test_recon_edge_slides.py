@@ -82,7 +82,9 @@ def test_a_depth_step_that_stays_in_view_is_kept(seed):
 
 
 # planes filling the view of cameras toed in past their convergence (from a sweep over random rigs:
-# without the rule 8% and 1% of their points were 100-150 mm off)
+# without the rule 8% and 1% of their points were 100-150 mm off).  The first one's slid points came
+# through the single-camera path, which a flat scene no longer takes (it does not fix the projector's
+# axis): there the rule must only do no harm
 _WALLS = {
     "800x600 toe 10.9": dict(size=(800, 600), baseline_mm=174.1, toe_in_deg=10.87, subject_distance_mm=831.9,
                              period_camera_px=8.28, projector_offset_mm=(0.2, -105.5, -6.9), projector_roll_deg=-2.74,
@@ -115,11 +117,89 @@ def test_a_wall_seen_past_the_cameras_convergence_has_no_slid_regions(tmp_path, 
     frame = reader.read_frame(0)
     scores = {}
     for rule in (True, False):
-        o = ReconstructionOptions(match=MatchOptions(edge_slides=rule))
+        o = ReconstructionOptions(match=MatchOptions(edge_slides=rule, wide_order_search=False))
         res = reconstruct_frame(reader.rig, frame, o, session_meta=reader.meta)
         scores[rule], _ = score_against_truth(res.cloud.points, truth, 0)
-    # the scene is a real trap: without the rule whole regions land fringes off
-    assert scores[False].frac_over_2mm > 0.005
+    if name != "800x600 toe 10.9":
+        # the scene is a real trap: without the rule whole regions land fringes off
+        assert scores[False].frac_over_2mm > 0.005
     assert scores[True].frac_over_2mm < 0.0005
     assert scores[True].mean < 0.2
     assert scores[True].n > 0.9 * scores[False].n
+
+
+def _strays(seed: int, periods: int, nudge_px: float = 0.0):
+    """Rows as in ``_scene``, every row matched to its true partners up to two crossings before the
+    last one the right view holds; then one left crossing beyond the view (``2 periods - 1`` crossings
+    past the last seen) paired ``periods`` fringes off with a free right crossing in view, as the row
+    passes and the growing along curves leave behind a run that ends at the view's edge.  ``nudge_px``
+    moves the stray left crossing, so its jump is no longer a whole number of periods."""
+    left, right, _, true = _scene(seed, 1)
+    k = 60
+    match = true.copy()
+    strays = []
+    for y in range(30):
+        a0 = y * k
+        row_true = true[a0:a0 + k]
+        last_seen = int(np.flatnonzero(row_true >= 0).max())
+        match[a0 + last_seen - 1:a0 + last_seen + 1] = -1
+        i_s = a0 + last_seen + 2 * periods - 1
+        match[i_s] = row_true[last_seen - 1]
+        left.x[i_s] += nudge_px
+        strays.append(i_s)
+    return left, right, match, true, np.array(strays)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+@pytest.mark.parametrize("periods", [2, 5])
+def test_a_match_that_its_row_run_puts_beyond_the_view_is_unmatched(seed, periods):
+    from fringescan.core.matching import unmatch_beyond_view
+
+    left, right, match, true, strays = _strays(seed, periods)
+    assert np.all(match[strays] >= 0) and np.all(true[strays] == -1)
+    view = (np.zeros(30), np.full(30, 399.0))
+    out, dropped = unmatch_beyond_view(left, right, match, local_widths(left), view)
+    assert dropped == strays.size
+    assert np.all(out[strays] == -1)
+    others = np.setdiff1d(np.flatnonzero(match >= 0), strays)
+    np.testing.assert_array_equal(out[others], match[others])
+    # the run's continuation in view (a wide right view): a depth step, kept
+    out, dropped = unmatch_beyond_view(left, right, match, local_widths(left), (np.zeros(30), np.full(30, 2000.0)))
+    assert dropped == 0
+    # a jump of no whole number of periods is a depth edge, not a slide: kept
+    left, right, match, _, strays = _strays(seed, periods, nudge_px=7.0)
+    out, dropped = unmatch_beyond_view(left, right, match, local_widths(left), view)
+    assert dropped == 0
+
+
+# a wall of smooth texture seen by cameras toed in by 19 degrees, partly out of the right view: the
+# coarse rows pair most of it 10-20 periods off, and the near order corrections cannot reach that
+# (from a sweep over random rigs; two texture and noise draws of the same rig)
+_FAR_SLID = dict(size=(1280, 960), baseline_mm=238.6, toe_in_deg=18.94, subject_distance_mm=845.8,
+                 period_camera_px=20.12, projector_offset_mm=(-18.0, -67.6, 27.9), projector_roll_deg=-0.22,
+                 defocus_px=0.76, distortion=None)
+
+
+@pytest.mark.parametrize("seed", [24, 124])
+def test_a_wall_slid_by_tens_of_periods_is_put_back_by_the_wide_order_search(tmp_path, seed):
+    from fringescan.reconstruction import ReconstructionOptions, reconstruct_frame
+    from fringescan.session import SessionReader
+    from fringescan.sim import simulate
+    from fringescan.sim.metrics import score_against_truth
+    from fringescan.sim.render import RenderOptions
+    from fringescan.sim.rig import SimRig
+    from fringescan.sim.truth import Truth
+
+    opts = RenderOptions(seed=seed, read_noise_dn=0.7, ambient=0.065, exposure=0.909, camera_blur_px=1.0)
+    simulate("plane", tmp_path, seed=seed, rig=SimRig.default(**_FAR_SLID), options=opts)
+    reader = SessionReader(tmp_path / "session")
+    truth = Truth(tmp_path / "truth")
+    frame = reader.read_frame(0)
+    scores = {}
+    for wide in (True, False):
+        o = ReconstructionOptions(match=MatchOptions(wide_order_search=wide, beyond_view=wide))
+        res = reconstruct_frame(reader.rig, frame, o, session_meta=reader.meta)
+        scores[wide], _ = score_against_truth(res.cloud.points, truth, 0)
+    assert scores[False].frac_over_2mm > 0.02  # the trap: whole regions tens of periods off
+    assert scores[True].frac_over_2mm < 0.0005
+    assert scores[True].mean < 0.1
