@@ -193,15 +193,16 @@ def flat_scene(points: np.ndarray, min_relief: float = 0.02, max_points: int = 2
     """Whether the points lie on one plane: 90% of them within ``min_relief`` times the scene's
     extent (RMS, its second largest direction) of a plane fitted robustly (a few stray matches
     tens of mm off do not make a wall curved).  points : (N, 3), NaN rows ignored."""
-    pts = np.asarray(points, np.float64)
+    pts = np.asarray(points)
+    pts = pts[:: max(1, len(pts) // max_points)].astype(np.float64)  # a subsample is plenty
     pts = pts[np.isfinite(pts).all(axis=1)]
     if len(pts) < 10:
         return False
-    pts = pts[:: max(1, len(pts) // max_points)]
     keep = np.ones(len(pts), bool)
     for _ in range(4):  # refit on the points near the last plane
-        c = pts[keep].mean(axis=0)
-        ev, vec = np.linalg.eigh(np.cov((pts[keep] - c).T))
+        q = pts[keep]
+        c = q.mean(axis=0)
+        ev, vec = np.linalg.eigh((q - c).T @ (q - c) / len(q))
         dist = np.abs((pts - c) @ vec[:, 0])
         keep = dist <= 3.0 * np.median(dist[keep]) + 1e-9
         if keep.sum() < 10:
