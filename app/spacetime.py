@@ -89,7 +89,10 @@ class TemporalOptions:
         carried point that a newest camera sees, at most the share ``carry_max_bad`` may disagree with it by
         more than ``max(carry_agree_mm, gate_sigmas * noise)`` (where the motion is not smooth, as between
         chin and neck, they do); a registration point more than ``carry_hidden_mm`` behind the newest surface
-        is hidden from that camera, not in disagreement.
+        is hidden from that camera, not in disagreement.  0.75 mm: on the moving heads (two seeds) the
+        registration under the chin lands 0.5-0.75 mm off a newest frame that sees more of it, while the
+        samples it carries there stay within 1 mm of the surface (0.5 dropped them; no more carried point
+        lands beyond 2 mm at 0.75).
     carry_max_dev_mm : a carried point's displacement may differ from its registration neighbours' by this.
     carry_voxel_mm, carry_min_samples : carried samples are merged per voxel (mean position and colour);
         a voxel with fewer samples than this in the 3 x 3 x 3 voxels around it is dropped (isolated samples).
@@ -128,7 +131,7 @@ class TemporalOptions:
     carry: bool = True
     carry_support_mm: float = 12.0
     carry_check_mm: float = 12.0
-    carry_agree_mm: float = 0.5
+    carry_agree_mm: float = 0.75
     carry_max_bad: float = 0.25
     carry_hidden_mm: float = 3.0
     carry_max_dev_mm: float = 1.0
