@@ -161,19 +161,26 @@ def _local_modulation(fm: FringeMaps) -> np.ndarray:
     return cv2.blur(half, (5, 5))
 
 
+def _bright_end(local: np.ndarray) -> float:
+    # the bright end of the local modulation (its 98th percentile over the lit pixels, every 4th row
+    # and column), NaN where fewer than 100 are lit
+    lit = local[::4, ::4]
+    lit = lit[lit > 0]
+    return float(np.percentile(lit, 98)) if lit.size >= 100 else float("nan")
+
+
 def fringe_contrast(fm: FringeMaps, local: np.ndarray | None = None) -> float:
     """The share of the modulation the fringes keep in ``pos - neg``: its amplitude over ``2 Ia``
     (``sqrt(2)`` times the RMS ratio, on the well-lit pixels: local modulation over half the bright
     end).  About 1 for sharp fringes; the optics' blur lowers it at a short period (0.2 at 4.2 px a
     period and 1 px of blur).  NaN where too few pixels are lit.  ``local`` : ``_local_modulation(fm)``."""
     local = _local_modulation(fm) if local is None else local
-    lit = local[::4, ::4]
-    lit = lit[lit > 0]
-    if lit.size < 100:
+    top = _bright_end(local)
+    if not np.isfinite(top):
         return float("nan")
     # every 4th row and column is plenty (the local mean is smooth), each row's columns shifted by
     # one more pixel: a fringe of any period, even 4 px, is sampled at all its phases
-    ys, xs = np.nonzero(local[::2, ::2] > 0.5 * float(np.percentile(lit, 98)))
+    ys, xs = np.nonzero(local[::2, ::2] > 0.5 * top)
     if ys.size < 100:
         return float("nan")
     step = max(1, ys.size // 20000)
@@ -191,11 +198,9 @@ def diff_noise(fm: FringeMaps, faint: tuple[float, float] = (0.01, 0.1), local: 
     about vertical on a rectified view, change little from one row to the next, and the noise is
     what is left.  NaN where too few such pixels are.  ``local`` : ``_local_modulation(fm)``."""
     local = _local_modulation(fm) if local is None else local
-    lit = local[::4, ::4]
-    lit = lit[lit > 0]
-    if lit.size < 100:
+    top = _bright_end(local)
+    if not np.isfinite(top):
         return float("nan")
-    top = float(np.percentile(lit, 98))
     sel = (local > faint[0] * top) & (local < faint[1] * top)
     if np.count_nonzero(sel) < 500:
         return float("nan")

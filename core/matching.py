@@ -1010,13 +1010,6 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
     (labels, curves), gaps = _together(map_rows, fringe_curves, lambda: (log_side_gaps(left), log_side_gaps(right)))
     o1 = dataclasses.replace(o, texture_scale=o.coarse_texture_scale)
     m1 = match_rows(left, right, white_left, white_right, o1, rows=coarse, features=feats, gaps=gaps, map_rows=map_rows)
-    samples = None  # the white samples the order corrections compare (they depend on no match)
-    # a wide order search: every shift that keeps a row's partners on the row (a row's crossings / 2
-    # periods), moving a region far only by a clear margin, on a fifth of its half-periods (the rest
-    # can lie beyond the view at the right order).  Not on the coarse rows: their regions are single
-    # rows' runs, too little texture to tell a far order from chance (a sphere at 4 px a period slid)
-    wide = dict(shifts=int(np.max(np.diff(right.row_start))) // 2 + 1, min_share=o.wide_min_share,
-                max_cost_ratio=o.wide_cost_ratio) if o.wide_order_search else {}
     if (m1 >= 0).sum() < 20:
         feats = crossing_features(left, right, white_left, white_right, masks, widths=(feats[0], feats[2]),
                                   map_rows=map_rows)
@@ -1044,6 +1037,13 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
     o2 = dataclasses.replace(o, edge_skip_fraction=1.0)
     m2 = match_rows(left, right, white_left, white_right, o2, prior_x_right=prior, disparity_window_px=(lo, hi),
                     features=near, gaps=gaps, map_rows=map_rows)
+    samples = None  # the white samples both order corrections compare (they depend on no match)
+    # a wide order search: every shift that keeps a row's partners on the row (a row's crossings / 2
+    # periods), moving a region far only by a clear margin, on a fifth of its half-periods (the rest
+    # can lie beyond the view at the right order).  Not on the coarse rows: their regions are single
+    # rows' runs, too little texture to tell a far order from chance (a sphere at 4 px a period slid)
+    wide = dict(shifts=int(np.max(np.diff(right.row_start))) // 2 + 1, min_share=o.wide_min_share,
+                max_cost_ratio=o.wide_cost_ratio) if o.wide_order_search else {}
     if o.order_correction:
         m2, info = correct_fringe_order(left, right, m2, white_left, white_right, labels,
                                         disparity_range_px=o.disparity_range_px, z_threshold=o.order_z_threshold,
@@ -1366,6 +1366,14 @@ def unmatch_beyond_view(left: Crossings, right: Crossings, match: np.ndarray, wi
 
 
 @numba.njit(cache=True, nogil=True)
+def _whole_periods(k, tol):
+    # k (periods, a number or an array) is a non-zero whole number: the local half-period is known to a
+    # few percent, so over many periods the test loosens with k
+    rk = np.rint(k)
+    return (rk != 0) & (np.abs(k - rk) < np.maximum(tol, 0.05 * np.abs(k)))
+
+
+@numba.njit(cache=True, nogil=True)
 def _beyond_view_kernel(match, lx, rx, rs, widths, first, last, min_run, tol, drop):
     for y in range(rs.size - 1):
         a0, a1 = rs[y], rs[y + 1]
@@ -1398,9 +1406,7 @@ def _beyond_view_kernel(match, lx, rx, rs, widths, first, last, min_run, tol, dr
                 if anchor >= 0 and run[q] != run[anchor]:
                     pred = lx[i] - d[anchor]
                     out = pred > last[y] + hw if forward else pred < first[y] - hw
-                    k = (d[q] - d[anchor]) / (2.0 * hw)
-                    rk = np.rint(k)
-                    if out and rk != 0 and abs(k - rk) < max(tol, 0.05 * abs(k)):
+                    if out and _whole_periods((d[q] - d[anchor]) / (2.0 * hw), tol):
                         drop[i] = True
                         continue
                 if size[run[q]] >= min_run and not drop[i]:
@@ -1412,8 +1418,7 @@ def _unmatch_edge_slides_once(left, right, match, reg, widths, right_view, tol_p
     if a.size == 0:
         return match, 0
     k = jump / (2.0 * np.maximum(np.asarray(widths, np.float64)[b], 1.0))
-    # the local half-period is known to a few percent: over many periods the test loosens with k
-    whole = (np.rint(k) != 0) & (np.abs(k - np.rint(k)) < np.maximum(tol_periods, 0.05 * np.abs(k)))
+    whole = _whole_periods(k, tol_periods)
     if not whole.any():
         return match, 0  # no boundary jumps by whole periods: no region can have slid
     # each side of such a boundary, moved to continue the other side: the side further right on the
@@ -1643,7 +1648,8 @@ def _order_shifts(wl, wr, left, right, lo_d, hi_d, nreg, ks, a, b, y, ra, min_in
             mean = s1 / cnt
             var = np.maximum(s2 / cnt - mean ** 2, 1e-12)
             z = mean / np.sqrt(var / np.maximum(cnt - 1, 1))
-            # enough paired evidence (most of the region's half-periods) and clearly better
+            # enough paired evidence (half the region's half-periods, min_share of them for a far shift)
+            # and clearly better
             cand = (cnt >= min_intervals) & (cnt >= (min_share if far else _NEAR_SHARE) * n_int) & (z < -z_threshold)
             if far and ratio < 1.0:
                 cand &= mean < -(1.0 - ratio) * base[i] / cnt

@@ -475,14 +475,21 @@ def crossing_orders(model: ProjectorModel, points: np.ndarray, crossings: Crossi
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _curve_seed_orders(q, lab, n_lab):
-    # per crossing, the order its curve's known members agree on, NaN where none or they differ
+def _curve_order_range(q, lab, n_lab):
+    # per curve, the lowest and highest order of its known members (inf, -inf where none)
     lo = np.full(n_lab, np.inf)
     hi = np.full(n_lab, -np.inf)
     for i in range(q.size):
         if np.isfinite(q[i]):
             lo[lab[i]] = min(lo[lab[i]], q[i])
             hi[lab[i]] = max(hi[lab[i]], q[i])
+    return lo, hi
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _curve_seed_orders(q, lab, n_lab):
+    # per crossing, the order its curve's known members agree on, NaN where none or they differ
+    lo, hi = _curve_order_range(q, lab, n_lab)
     out = np.full(q.size, np.nan)
     for i in range(q.size):
         if lo[lab[i]] == hi[lab[i]]:
@@ -496,12 +503,7 @@ def _curve_orders_kernel(q, lab, n_lab, rs):
     # them would break the order of its row (a known order above it before it, or below it after it):
     # such a curve, or a count it rests on, ran across a jump in depth.  An equal order is let be (a
     # fringe's change-over found twice)
-    lo = np.full(n_lab, np.inf)
-    hi = np.full(n_lab, -np.inf)
-    for i in range(q.size):
-        if np.isfinite(q[i]):
-            lo[lab[i]] = min(lo[lab[i]], q[i])
-            hi[lab[i]] = max(hi[lab[i]], q[i])
+    lo, hi = _curve_order_range(q, lab, n_lab)
     veto = np.zeros(n_lab, np.bool_)
     for y in range(rs.size - 1):
         prev = np.nan

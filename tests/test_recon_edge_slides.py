@@ -97,29 +97,36 @@ _WALLS = {
 }
 
 
-@pytest.mark.parametrize("name", sorted(_WALLS))
-def test_a_wall_seen_past_the_cameras_convergence_has_no_slid_regions(tmp_path, name):
+def _wall_scores(tmp_path, rig_kw: dict, opts, variants: dict) -> dict:
+    """Simulate a wall on the rig ``SimRig.default(**rig_kw)`` with render options ``opts``, and score
+    (against the truth) its reconstruction with each of ``variants`` (key: MatchOptions)."""
     from fringescan.reconstruction import ReconstructionOptions, reconstruct_frame
     from fringescan.session import SessionReader
     from fringescan.sim import simulate
     from fringescan.sim.metrics import score_against_truth
-    from fringescan.sim.render import RenderOptions
     from fringescan.sim.rig import SimRig
     from fringescan.sim.truth import Truth
 
-    c = dict(_WALLS[name])
-    opts = RenderOptions(seed=c.pop("seed"), read_noise_dn=c.pop("read_noise_dn"), ambient=c.pop("ambient"),
-                         exposure=c.pop("exposure"), camera_blur_px=c.pop("camera_blur_px"))
-    rig = SimRig.default(**c)
-    simulate("plane", tmp_path, seed=opts.seed, rig=rig, options=opts)
+    simulate("plane", tmp_path, seed=opts.seed, rig=SimRig.default(**rig_kw), options=opts)
     reader = SessionReader(tmp_path / "session")
     truth = Truth(tmp_path / "truth")
     frame = reader.read_frame(0)
     scores = {}
-    for rule in (True, False):
-        o = ReconstructionOptions(match=MatchOptions(edge_slides=rule, wide_order_search=False))
-        res = reconstruct_frame(reader.rig, frame, o, session_meta=reader.meta)
-        scores[rule], _ = score_against_truth(res.cloud.points, truth, 0)
+    for key, match in variants.items():
+        res = reconstruct_frame(reader.rig, frame, ReconstructionOptions(match=match), session_meta=reader.meta)
+        scores[key], _ = score_against_truth(res.cloud.points, truth, 0)
+    return scores
+
+
+@pytest.mark.parametrize("name", sorted(_WALLS))
+def test_a_wall_seen_past_the_cameras_convergence_has_no_slid_regions(tmp_path, name):
+    from fringescan.sim.render import RenderOptions
+
+    c = dict(_WALLS[name])
+    opts = RenderOptions(seed=c.pop("seed"), read_noise_dn=c.pop("read_noise_dn"), ambient=c.pop("ambient"),
+                         exposure=c.pop("exposure"), camera_blur_px=c.pop("camera_blur_px"))
+    scores = _wall_scores(tmp_path, c, opts, {rule: MatchOptions(edge_slides=rule, wide_order_search=False)
+                                              for rule in (True, False)})
     if name != "800x600 toe 10.9":
         # the scene is a real trap: without the rule whole regions land fringes off
         assert scores[False].frac_over_2mm > 0.005
@@ -182,24 +189,11 @@ _FAR_SLID = dict(size=(1280, 960), baseline_mm=238.6, toe_in_deg=18.94, subject_
 
 @pytest.mark.parametrize("seed", [24, 124])
 def test_a_wall_slid_by_tens_of_periods_is_put_back_by_the_wide_order_search(tmp_path, seed):
-    from fringescan.reconstruction import ReconstructionOptions, reconstruct_frame
-    from fringescan.session import SessionReader
-    from fringescan.sim import simulate
-    from fringescan.sim.metrics import score_against_truth
     from fringescan.sim.render import RenderOptions
-    from fringescan.sim.rig import SimRig
-    from fringescan.sim.truth import Truth
 
     opts = RenderOptions(seed=seed, read_noise_dn=0.7, ambient=0.065, exposure=0.909, camera_blur_px=1.0)
-    simulate("plane", tmp_path, seed=seed, rig=SimRig.default(**_FAR_SLID), options=opts)
-    reader = SessionReader(tmp_path / "session")
-    truth = Truth(tmp_path / "truth")
-    frame = reader.read_frame(0)
-    scores = {}
-    for wide in (True, False):
-        o = ReconstructionOptions(match=MatchOptions(wide_order_search=wide, beyond_view=wide))
-        res = reconstruct_frame(reader.rig, frame, o, session_meta=reader.meta)
-        scores[wide], _ = score_against_truth(res.cloud.points, truth, 0)
+    scores = _wall_scores(tmp_path, _FAR_SLID, opts, {wide: MatchOptions(wide_order_search=wide, beyond_view=wide)
+                                                      for wide in (True, False)})
     assert scores[False].frac_over_2mm > 0.02  # the trap: whole regions tens of periods off
     assert scores[True].frac_over_2mm < 0.0005
     assert scores[True].mean < 0.1
