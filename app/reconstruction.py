@@ -24,12 +24,14 @@ from .core.fringes import Crossings, find_crossings, fringe_maps, sine_lut_from_
 from .core.fusion import attached, fuse_maps, left_right_consistent, remove_outliers, scattered
 from .core.localize import detect_face, finite_box, keep_rows, modulation_mask, region_from
 from .core.matching import MatchOptions, match_crossings, view_columns
+from .core.motion import triplet_motion
 from .core.projector import (
     ProjectorModel,
     ViewGeometry,
     crossing_orders,
     fit_projector_model,
     match_with_projector,
+    off_pencil_matches,
     projector_disparity,
     refit_projector_model,
     right_only_pixels,
@@ -59,6 +61,13 @@ class ReconstructionOptions:
         the fringes (Gaussian sigma along and across them, px; see ``average_faint_fringes``) before
         decoding; 0 decodes every pixel alone.
     faint_min_modulation : the floor of ``min_modulation`` for averaged pixels (their noise is lower).
+    faint_tier2 : where an averaged pixel is still too faint, it is averaged again along its fringe's
+        curve, this many times longer (``fringe_maps``); 0 does not.  2 covers 0.4-1.2 points more of
+        the dark hair on heads, and doubles the share of points beyond 2 mm on some noisy rigs (70
+        simulated rigs: 7 got worse, one 0.11 -> 0.22%): off unless asked for.
+    motion_max_shift_rad : pixels whose fringes moved more than this (radians of phase) between the pos
+        and neg exposures are not decoded (``core.motion.triplet_motion``: a subject moving during a
+        sequential triplet); 0 decodes them.
     faint_max_noise_mm : such a pixel is kept where its neighbourhood's depth scatters (before the
         smoothing) by at most this, RMS: its noise is in pixels, so a coarser camera keeps less.
     use_face : localise the face on the white image (else: the well-modulated region only).
@@ -72,6 +81,12 @@ class ReconstructionOptions:
         view on the calling thread, the other on a small shared pool thread).
     single_view : also triangulate, against the projector's fringe planes, the pixels that only one
         camera decodes (the other camera occluded, or too dark there).
+    single_view_one_end : also triangulate a half-period with one known order against the projector, where
+        the half-period beside it and its far end agree (``projector_disparity``'s ``crossings``): a
+        little more of the hair (0.1-1 point), but more points beyond 2 mm on some rigs (one of 70:
+        0.08 -> 0.16%), so off unless asked for.
+    pencil_check : with the pencil fitted on the frame, unmatch the patches of stereo pairs whose points sit
+        off its fringe planes (``off_pencil_matches``).
     min_slip_separation : an earlier frame's projector pencil is used to match (left, right and
         projector agreeing) only where a stereo pair slipped by one fringe period lands at least this
         far (half-periods, median) off its planes; a projector near the line through the two cameras
@@ -84,6 +99,8 @@ class ReconstructionOptions:
     faint_sigma_px: tuple[float, float] = (2.0, 0.7)
     faint_min_modulation: float = 1.0
     faint_max_noise_mm: float = 0.75
+    faint_tier2: float = 0.0
+    motion_max_shift_rad: float = 0.8
     use_face: bool = True
     linearise: str | bool = "auto"
     coarse_rows: int = 160
@@ -92,6 +109,8 @@ class ReconstructionOptions:
     threads: int = 2
     single_view: bool = True
     min_slip_separation: float = 0.2
+    pencil_check: bool = True
+    single_view_one_end: bool = False
     match: MatchOptions = field(default_factory=MatchOptions)
     dense_options: DenseOptions = field(default_factory=DenseOptions)
 
@@ -305,7 +324,8 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     # averaged pixels decode down to the lower floor; a pixel left alone needs the higher one (the
     # stages below take one floor, the lower, and such a pixel's modulation is cleared)
     fms = per_view(lambda cam: fringe_maps(views[cam]["pos"], views[cam]["neg"], views[cam]["white"], sine_lut,
-                                           o.faint_snr, o.faint_sigma_px, plain_floor=o.min_modulation))
+                                           o.faint_snr, o.faint_sigma_px, plain_floor=o.min_modulation,
+                                           faint_tier2=o.faint_tier2))
     floor = min(o.min_modulation, o.faint_min_modulation) if o.faint_snr > 0 else o.min_modulation
     clock.lap("phase")
 
@@ -324,6 +344,22 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     if any(regions[c].method == "empty" for c in regions):
         warnings.append(f"frame {frame.index}: no fringes found (image black, saturated or unlit)")
         return _empty(frame.index, rect, clock, warnings, (h, w))
+    if o.motion_max_shift_rad > 0:
+        def motion(c: str) -> float:
+            # where the subject moved between pos and neg, pos - neg encodes no one phase: not decoded
+            # (looked for in the view's region, with a margin for the window)
+            x0, y0, x1, y1 = regions[c].box
+            sl = (slice(max(0, y0 - 16), min(h, y1 + 16)), slice(max(0, x0 - 16), min(w, x1 + 16)))
+            v = views[c]
+            tm = triplet_motion(v["pos"][sl], v["neg"][sl], v["white"][sl], max_shift_rad=o.motion_max_shift_rad)
+            fms[c].modulation[sl][tm.moved] = 0.0
+            return tm.moved_share
+
+        moved = per_view(motion)
+        if max(moved.values()) > 0.005:
+            warnings.append(f"frame {frame.index}: the subject moved during the triplet: {100 * moved['left']:.1f}% "
+                            f"of the left view and {100 * moved['right']:.1f}% of the right not decoded")
+        clock.lap("motion")
 
     # --- sparse: change-overs, row matching, triangulation
     cross = per_view(lambda c: find_crossings(fms[c], regions[c].mask, min_modulation=floor))
@@ -347,6 +383,7 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
         return pts
 
     match, sparse_all = None, None
+    redo_rows = np.zeros(0, np.int64)  # rows whose dense match must be made again (matches dropped there)
     if projector is not None and not projector.separation >= o.min_slip_separation:
         projector = None  # it cannot check pairs on this rig (or was fitted on a flat scene): search
     if projector is not None:
@@ -415,11 +452,11 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
         def dense_match(a: str, b: str, match_ab: np.ndarray):
             return match_dense(ph[a], cross[a], cross[b], ph[b], match_ab, with_box=True)
 
-        def dense_both():
-            return dense_match("left", "right", match), dense_match("right", "left", inv)
+        def dense_both(m: np.ndarray, m_inv: np.ndarray):
+            return dense_match("left", "right", m), dense_match("right", "left", m_inv)
 
         if nt >= 2:
-            dense_future = _pool().submit(dense_both)
+            dense_future = _pool().submit(dense_both, match, inv)
     try:
         # --- projector axis from the fringe curves, on the row matcher's matches: the ones grown later
         # (rims, steep sides) are right as a rule, but a slip among them tilts a fringe plane
@@ -441,13 +478,31 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
         if projector is not None:
             # the earlier frame's pencil, refined on this frame's points (the subject's depths here)
             projector = refit_projector_model(projector, sparse_rect[ok])
+        fitted_here = projector is None
         if projector is None and axis is not None and o.dense:
             projector = fit_projector_model(rect.R1 @ axis.direction, rect.R1 @ axis.point,
                                             np.where(fit_ok[:, None], sparse_rect, np.nan), cross["left"])
+            if projector is None and o.single_view:
+                warnings.append(f"frame {frame.index}: the projector's fringe planes do not fit the matched "
+                                "change-overs (subject moving during the triplet?): no single-camera points")
         if projector is not None:
             # whether the next frames may match against it
             projector = dataclasses.replace(projector, separation=slip_separation(projector, cross["left"], cross["right"],
                                                                                   match, views_geo["left"]))
+        if fitted_here and projector is not None and o.pencil_check:
+            # the projector as a third view: a patch of pairs that sits off its fringe planes is wrong (a
+            # right pair is on one; a pencil that cannot tell slips only lets some wrong ones through)
+            slipped = off_pencil_matches(projector, sparse_rect, match, cross["left"])
+            if slipped.any():
+                redo_rows = np.unique(cross["left"].rows[slipped])
+                match = match.copy()
+                match[slipped] = -1
+                ok = match >= 0
+                sparse_all = np.where(ok[:, None], sparse_all, np.nan)
+                sparse_rect = np.where(ok[:, None], sparse_rect, np.nan)
+                sparse = sparse_all[ok].astype(np.float32)
+                inv = np.full(len(cross["right"]), -1, np.int64)
+                inv[match[ok]] = np.flatnonzero(ok)
         if projector is not None and o.single_view and o.dense:
             pts_r = np.full((len(cross["right"]), 3), np.nan)
             pts_r[match[ok]] = sparse_rect[ok]
@@ -470,13 +525,21 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
         single = {}
         if orders:
             single = per_view(lambda c: projector_disparity(projector, ph[c], orders[c], fms[c].modulation,
-                                                            floor, views_geo[c], o.depth_range_mm))
+                                                            floor, views_geo[c], o.depth_range_mm,
+                                                            cross[c] if o.single_view_one_end else None))
             clock.lap("single_view")
     except BaseException:
         if dense_future is not None:
             wait([dense_future])  # never leave the pool's work running behind an error
         raise
-    (xr_of_l, w_l, box_l), (xl_of_r, w_r, box_r) = dense_future.result() if dense_future is not None else dense_both()
+    (xr_of_l, w_l, box_l), (xl_of_r, w_r, box_r) = (dense_future.result() if dense_future is not None
+                                                     else dense_both(match, inv))
+    if redo_rows.size:
+        # the rows that lost pairs, with the matches kept (the same on both grids: rectified rows)
+        box_l = _box_union(box_l, match_dense(ph["left"], cross["left"], cross["right"], ph["right"], match, True,
+                                              redo_rows, (xr_of_l, w_l))[2])
+        box_r = _box_union(box_r, match_dense(ph["right"], cross["right"], cross["left"], ph["left"], inv, True,
+                                              redo_rows, (xl_of_r, w_r))[2])
     clock.lap("dense_match")
     # the dense maps only live inside the matched rows and columns: work on that crop
     boxes = [box_l, box_r] + [finite_box(single[c]) for c in single]
@@ -561,6 +624,15 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
                        {"left": disp_l, "right": disparity["right"]}, projector, n_single)
 
 
+def _box_union(a: tuple[int, int, int, int], b: tuple[int, int, int, int]) -> tuple[int, int, int, int]:
+    # (x0, y0, x1, y1) end-exclusive boxes, (0, 0, 0, 0) when empty
+    if a[2] <= a[0] or a[3] <= a[1]:
+        return b
+    if b[2] <= b[0] or b[3] <= b[1]:
+        return a
+    return min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3])
+
+
 def _plain(cross: Crossings, averaged: np.ndarray | None) -> np.ndarray:
     """(N,) bool: the change-overs on pixels whose signals were not averaged (all when none were)."""
     if averaged is None:
@@ -635,6 +707,7 @@ def warm_up_kernels() -> None:
     phase = HalfPeriodPhase(psi, seg, np.ones((2, 400), np.float32), np.zeros((2, 400), np.int8))
     disp = projector_disparity(model, phase, orders, mod, 2.5, view, (100.0, 3000.0))
     match_with_projector(model, cr, cr, view, (-1000.0, 1000.0), rows=(0, 2))
+    off_pencil_matches(model, pts * np.array([1.0, 1.0, 1.03]), np.arange(16), cr)  # points between planes
     only = np.zeros((2, 400), bool)
     unoccluded(disp, only, disp, -1.0, 0.5)
     right_only_pixels(only, disp, only)

@@ -327,15 +327,16 @@ def _collect(y, j, start, xb, rs_b, psi_b, seg_b, side_b, sx, sv):
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _match_kernel(psi_a, seg_a, side_a, rs_a, xa_cross, xb_cross, rs_b, psi_b, seg_b, side_b, match, wgt_a, wgt_b,
-                  out_x, out_w, box):
-    # rows are independent; every output pixel is written.  box gets (x0, y0, x1, y1), end-exclusive,
-    # of the finite out_x (all 0 when none): the bounding box comes free with the writes
+                  rows, out_x, out_w, box):
+    # rows are independent; every pixel of the (ascending) rows is written.  box gets (x0, y0, x1, y1),
+    # end-exclusive, of the finite out_x on them (all 0 when none): it comes free with the writes
     h, w = psi_a.shape
     bx0, by0, bx1, by1 = w, h, 0, 0
     wb = psi_b.shape[1]
     sx = np.empty(4 * w + 8)
     sv = np.empty(4 * w + 8)
-    for y in range(h):
+    for yi in range(rows.size):
+        y = rows[yi]
         for x in range(w):
             out_x[y, x] = np.nan
             out_w[y, x] = 0.0
@@ -411,7 +412,8 @@ def _match_kernel(psi_a, seg_a, side_a, rs_a, xa_cross, xb_cross, rs_b, psi_b, s
 
 
 def match_dense(phase_a: HalfPeriodPhase, crossings_a: Crossings, crossings_b: Crossings,
-                phase_b: HalfPeriodPhase, match_ab: np.ndarray, with_box: bool = False):
+                phase_b: HalfPeriodPhase, match_ab: np.ndarray, with_box: bool = False,
+                rows: np.ndarray | None = None, out: tuple[np.ndarray, np.ndarray] | None = None):
     """For every pixel of view a, the sub-pixel column in view b where the phase is the same.
 
     phase_a, phase_b : unfolded phases of the two views (same rectified rows).
@@ -420,16 +422,23 @@ def match_dense(phase_a: HalfPeriodPhase, crossings_a: Crossings, crossings_b: C
     confidence combining both views' phase conditioning.  with_box : also return the (x0, y0, x1, y1)
     box of the finite x_b, as :func:`fringescan.core.localize.finite_box` gives it (without its
     full-image scan).
+    rows, out : redo only these (ascending) rows of an earlier result ``out`` = (x_b, weight), in place
+    (rows are independent: after some matches changed); the box is then that of these rows.
     """
     h, w = phase_a.psi.shape
-    out_x = np.empty((h, w))
-    out_w = np.empty((h, w), np.float32)
+    if rows is None:
+        rows = np.arange(h, dtype=np.int64)
+        out_x = np.empty((h, w))
+        out_w = np.empty((h, w), np.float32)
+    else:
+        rows = np.asarray(rows, np.int64)
+        out_x, out_w = out
     side_a = phase_a.side if phase_a.side is not None else np.zeros(phase_a.psi.shape, np.int8)
     side_b = phase_b.side if phase_b.side is not None else np.zeros(phase_b.psi.shape, np.int8)
     box = np.zeros(4, np.int64)
     _match_kernel(phase_a.psi, phase_a.segment, side_a, crossings_a.row_start, crossings_a.x, crossings_b.x,
                   crossings_b.row_start, phase_b.psi, phase_b.segment, side_b, match_ab, phase_a.weight,
-                  phase_b.weight, out_x, out_w, box)
+                  phase_b.weight, rows, out_x, out_w, box)
     if with_box:
         return out_x, out_w, tuple(int(v) for v in box)
     return out_x, out_w

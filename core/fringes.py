@@ -120,7 +120,8 @@ def _maps_kernel(p, n, w, s_tab, use_lut, diff, sine, mod, white):
 
 def fringe_maps(pos: np.ndarray, neg: np.ndarray, white: np.ndarray,
                 sine_lut: tuple[np.ndarray, np.ndarray] | None = None, faint_snr: float = 0.0,
-                faint_sigma_px: tuple[float, float] = (2.0, 0.7), plain_floor: float = 0.0) -> FringeMaps:
+                faint_sigma_px: tuple[float, float] = (2.0, 0.7), plain_floor: float = 0.0,
+                faint_tier2: float = 0.0) -> FringeMaps:
     """Compute the fringe signals of one view from its three (rectified) images.
 
     pos, neg, white : (H, W) or (H, W, 3) arrays of one dtype, grey levels.
@@ -131,6 +132,9 @@ def fringe_maps(pos: np.ndarray, neg: np.ndarray, white: np.ndarray,
         or not any pixel was faint): the averaged ones may decode below the floor that pixels decoded
         alone need.  An averaged pixel gets ``Ia = 0`` where its fringe, after the average, stands out
         of the noise less than a pixel at this floor does alone (see :func:`fringe_contrast`).
+    faint_tier2 : with a floor, where an averaged pixel is still faint (its averaged ``Ia`` under
+        ``faint_snr`` times the average's noise) it is averaged again along the fringe's curve over
+        this many times the length, and decodes down to that average's floor; 0 (or 1) does not.
     """
     # single-channel images go to the kernel as they are (it converts each pixel as gray() would);
     # a strided view is copied first: the kernel is several times slower on one
@@ -148,7 +152,7 @@ def fringe_maps(pos: np.ndarray, neg: np.ndarray, white: np.ndarray,
     if faint_snr > 0:
         # the maps are this call's own: averaged in place
         fm = _average_faint(fm, faint_snr, faint_sigma_px, None, s_tab, sine_lut is not None, in_place=True,
-                            floor=plain_floor)
+                            floor=plain_floor, tier2=faint_tier2)
         if fm.averaged is None and plain_floor > 0:
             fm.modulation[fm.modulation < plain_floor] = 0.0  # nothing was faint: every pixel is left alone
     return fm
@@ -213,13 +217,14 @@ def diff_noise(fm: FringeMaps, faint: tuple[float, float] = (0.01, 0.1), local: 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _steered_kernel(sig, jxx, jxy, faint, hy0, hx0, y0, x0, taps, use_lut, s_tab, floor, avg_floor, diff, sine, mod,
-                    averaged):
+                    averaged, mv_box):
     # Every pixel of the full image: averaged[y, x] from the half-resolution ``faint`` (its box at
     # (hy0, hx0)); a faint one gets the weighted averages of the two interleaved signals sig (diff,
     # Ia; its box at (y0, x0)) along the fringe, tap t (weight taps[t]) at row y + t - r and column
     # x + slant (t - r), linear between columns, the slant -jxy / jxx at half resolution (the box's
     # grid); sin(phi) from them as the maps kernel computes it; a pixel that is not faint and under
     # ``floor`` of Ia gets Ia = 0 (too faint to decode alone), an averaged one under ``avg_floor`` too.
+    # mv_box (the box's shape, filled with -1 by the caller): each averaged pixel's averaged Ia.
     h, w = diff.shape
     bh, bw = sig.shape[0], sig.shape[1]
     r = (taps.size - 1) // 2
@@ -257,6 +262,7 @@ def _steered_kernel(sig, jxx, jxy, faint, hy0, hx0, y0, x0, taps, use_lut, s_tab
                 continue
             dv = a0 / wt
             mv = a1 / wt
+            mv_box[by, bx] = mv
             diff[y, x] = dv
             mod[y, x] = mv
             # as the maps kernel computes it: 2 white - pos - neg = 2 Ia, white - pos = Ia - diff / 2
@@ -264,6 +270,71 @@ def _steered_kernel(sig, jxx, jxy, faint, hy0, hx0, y0, x0, taps, use_lut, s_tab
                 if mv > 0 else 0.0
             if mv < avg_floor:
                 mod[y, x] = 0.0
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _streamline_kernel(sig, slant, mv_box, y0, x0, taps, gain_max, reach, reach_x, use_lut, s_tab, lo, hi, diff, sine,
+                       mod):
+    # The second tier: a box pixel whose first-tier average has Ia (mv_box) in [lo, hi) gets the
+    # weighted averages of sig along the fringe's own curve, traced row by row from the pixel up and
+    # down by the local ``slant`` (dx/dy, at half resolution: a curved fringe is followed, not cut
+    # across), tap t weighted taps[t]; the trace stops where the first tier's Ia falls under lo (off
+    # the lit surface, unlit, not averaged).  The pixel keeps its first-tier values unless
+    # - the first tier's Ia is over lo ``reach_x`` columns either side and the trace goes on for
+    #   ``reach`` rows both ways (both beyond the first tier's reach: a pixel just off a rim, whose
+    #   first-tier Ia the average drew in from the lit side, has unlit pixels on its other side),
+    # - the traced average's noise gain is under gain_max (the first tier's),
+    # - its own first-tier Ia is at least half the traced average's (no dip: a thin shadow);
+    # Ia under lo afterwards is set to 0.
+    bh, bw = mv_box.shape
+    r = (taps.size - 1) // 2
+    for by in range(bh):
+        for bx in range(bw):
+            m0 = mv_box[by, bx]
+            if not (lo <= m0 < hi) or bx < reach_x or bx + reach_x >= bw:
+                continue
+            if mv_box[by, bx - reach_x] < lo or mv_box[by, bx + reach_x] < lo:
+                continue  # a rim along the fringe (a silhouette) within the first tier's reach
+            a0 = taps[r] * sig[by, bx, 0]
+            a1 = taps[r] * sig[by, bx, 1]
+            wt = taps[r]
+            w2 = taps[r] * taps[r]
+            short = False
+            for step in (-1, 1):
+                xf = np.float32(bx)
+                yy = by
+                for t in range(1, r + 1):
+                    s = slant[min(yy // 2, slant.shape[0] - 1), min(max(int(xf + 0.5), 0) // 2, slant.shape[1] - 1)]
+                    yy += step
+                    xf += s * np.float32(step)
+                    xi = int(xf) if xf >= 0 else -1
+                    if yy < 0 or yy >= bh or xi < 0 or xi + 1 >= bw:
+                        short = short or t <= reach
+                        break
+                    f = xf - np.float32(xi)
+                    if mv_box[yy, xi if f < 0.5 else xi + 1] < lo:
+                        short = short or t <= reach
+                        break
+                    g = taps[r + step * t]
+                    gf = g * f
+                    g0 = g - gf
+                    a0 += g0 * sig[yy, xi, 0] + gf * sig[yy, xi + 1, 0]
+                    a1 += g0 * sig[yy, xi, 1] + gf * sig[yy, xi + 1, 1]
+                    wt += g
+                    w2 += g * g
+                if short:
+                    break
+            if short or np.sqrt(w2) >= gain_max * wt:
+                continue
+            dv = a0 / wt
+            mv = a1 / wt
+            if m0 < np.float32(0.5) * mv:
+                continue  # a dip: a thin shadow the trace crosses, its fringe drawn in from the lit rows
+            y, x = by + y0, bx + x0
+            diff[y, x] = dv
+            mod[y, x] = mv if mv >= lo else np.float32(0.0)
+            sine[y, x] = _sine_value(mv - np.float32(0.5) * dv, dv, np.float32(2.0) * mv, use_lut, s_tab) \
+                if mv > 0 else 0.0
 
 
 def average_faint_fringes(fm: FringeMaps, snr: float = 7.5, sigma_px: tuple[float, float] = (2.0, 0.7),
@@ -294,7 +365,7 @@ def _sine_table(sine_lut: tuple[np.ndarray, np.ndarray] | None) -> np.ndarray:
 
 
 def _average_faint(fm: FringeMaps, snr: float, sigma_px: tuple[float, float], noise: float | None,
-                   s_tab: np.ndarray, use_lut: bool, in_place: bool, floor: float = 0.0) -> FringeMaps:
+                   s_tab: np.ndarray, use_lut: bool, in_place: bool, floor: float = 0.0, tier2: float = 0.0) -> FringeMaps:
     # floor : pixels left alone under it get Ia = 0 (see fringe_maps), averaged ones under the same
     # signal to noise
     local = _local_modulation(fm)
@@ -340,19 +411,31 @@ def _average_faint(fm: FringeMaps, snr: float, sigma_px: tuple[float, float], no
     # this under the floor averaged pixels decode at anyway (0.6 against 1 grey level); a blurred
     # 4.2 px fringe keeps c = 0.2, and the pixels it then clears lie 1.5-4 px beyond the rim or in
     # shadow: change-overs of noise, in lines along the fringe, which the matcher slid on
-    avg_floor = 0.0
-    if floor > 0:
-        gain = float(np.sqrt(np.sum(taps.astype(np.float64) ** 2)) / np.sum(taps))
-        if sx > 0:
-            across = cv2.getGaussianKernel(2 * int(np.ceil(2.5 * sx)) + 1, sx).astype(np.float64)
-            gain *= float(np.sqrt(np.sum(across ** 2)))
-        c = fringe_contrast(fm, local)
-        avg_floor = gain * floor / min(c, 1.0) if np.isfinite(c) and c > 0 else 0.0
+    across_gain = 1.0
+    if sx > 0:
+        across = cv2.getGaussianKernel(2 * int(np.ceil(2.5 * sx)) + 1, sx).astype(np.float64)
+        across_gain = float(np.sqrt(np.sum(across ** 2)))
+    gain = across_gain * float(np.sqrt(np.sum(taps.astype(np.float64) ** 2)) / np.sum(taps))
+    c = fringe_contrast(fm, local) if floor > 0 else float("nan")
+    c = min(c, 1.0) if np.isfinite(c) and c > 0 else float("nan")
+    avg_floor = gain * floor / c if np.isfinite(c) else 0.0
     diff, sine, mod = (fm.diff, fm.sine, fm.modulation) if in_place else (fm.diff.copy(), fm.sine.copy(),
                                                                           fm.modulation.copy())
     averaged = np.empty((h, w), np.bool_)
+    mv_box = np.full((y1 - y0, x1 - x0), -1.0, np.float32)
     _steered_kernel(sig, jxx, jxy, np.ascontiguousarray(faint_half[hy0:hy1, hx0:hx1]), hy0, hx0, y0, x0, taps,
-                    use_lut, s_tab, np.float32(floor), np.float32(avg_floor), diff, sine, mod, averaged)
+                    use_lut, s_tab, np.float32(floor), np.float32(avg_floor), diff, sine, mod, averaged, mv_box)
+    if tier2 > 1 and np.isfinite(c):
+        # where the first tier's average is itself faint (its Ia under snr times its own noise, as
+        # pixels alone are faint under snr times theirs), a longer average along the fringe's curve:
+        # sqrt(tier2) less noise, and a lower floor by the same rule as the first tier's
+        r2 = int(np.ceil(2.5 * tier2 * sy))
+        taps2 = np.exp(-0.5 * (np.arange(-r2, r2 + 1) / (tier2 * sy)) ** 2).astype(np.float32)
+        gain2 = across_gain * float(np.sqrt(np.sum(taps2.astype(np.float64) ** 2)) / np.sum(taps2))
+        slant = np.where(jxx > 0, np.clip(-jxy / np.where(jxx > 0, jxx, 1), -2, 2), 0).astype(np.float32)
+        _streamline_kernel(sig, slant, mv_box, y0, x0, taps2, np.float32(gain / across_gain), r + 1,
+                           int(np.ceil(2.5 * sx)) + 1, use_lut, s_tab,
+                           np.float32(gain2 * floor / c), np.float32(snr * gain * noise), diff, sine, mod)
     return FringeMaps(diff=diff, sine=sine, modulation=mod, white=fm.white, averaged=averaged)
 
 

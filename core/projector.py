@@ -92,6 +92,43 @@ def _fit_map(theta: np.ndarray, q: np.ndarray, w: np.ndarray) -> np.ndarray:
     return np.linalg.svd(A, full_matrices=False)[2][-1]
 
 
+def _local_units(g: np.ndarray, reach: int = 3) -> np.ndarray:
+    """Gaps ``g`` (in median fringe steps) in units of the local step: the median of the single-step gaps
+    (0.7-1.4) within ``reach`` gaps (the spacing drifts across the field)."""
+    one = (g >= 0.7) & (g <= 1.4)
+    out = g.astype(np.float64).copy()
+    for i in range(g.size):
+        sl = slice(max(0, i - reach), i + reach + 1)
+        near = g[sl][one[sl]]
+        if near.size:
+            out[i] = g[i] / np.median(near)
+    return out
+
+
+def _between_planes(c: np.ndarray, count: np.ndarray, tol: float = 0.2) -> np.ndarray:
+    """(M,) bool: the clusters to keep, of angles ``c`` (in fringe steps, ascending) holding ``count`` points.
+
+    Planes are whole half-periods apart.  A patch of pairs slipped by whole periods lands between two
+    (its fringes at another depth): a cluster a fraction of a step from both neighbours, whose two gaps
+    add up to a whole step.  The smallest such (or a cluster at an end a fraction from its neighbour) is
+    dropped, until none is left."""
+    keep = np.ones(c.size, bool)
+    while keep.sum() > 2:
+        idx = np.flatnonzero(keep)
+        g = _local_units(np.diff(c[idx]))
+        frac = (np.abs(g - np.rint(g)) > tol) | (g < 0.5)
+        cand = [0] if frac[0] else []
+        if frac[-1]:
+            cand.append(idx.size - 1)
+        s = g[:-1] + g[1:]
+        both = frac[:-1] & frac[1:] & (np.abs(s - np.rint(s)) <= tol) & (s >= 0.5)
+        cand.extend((np.flatnonzero(both) + 1).tolist())
+        if not cand:
+            break
+        keep[idx[min(cand, key=lambda t: count[idx[t]])]] = False
+    return keep
+
+
 def fit_projector_model(direction: np.ndarray, point: np.ndarray, points: np.ndarray, crossings: Crossings,
                         min_cluster: int = 8, max_refine_points: int = 3000,
                         max_order_rms: float = 0.06, min_inliers: float = 0.9) -> ProjectorModel | None:
@@ -148,6 +185,9 @@ def fit_projector_model(direction: np.ndarray, point: np.ndarray, points: np.nda
     if good.sum() < 5:
         return None
     centre, count, parity = mean[good], n_in[good], np.where(pol_sum[good] > 0, 0, 1)
+    # a patch of slipped pairs makes clusters between the planes: they would throw the ranks off
+    keep = _between_planes(centre / step, count)
+    centre, count, parity = centre[keep], count[keep], parity[keep]
     # ranks: successive clusters are a whole number of half-periods apart, of the right parity
     q = np.zeros(len(centre))
     q[0] = parity[0]
@@ -527,11 +567,28 @@ def _curve_orders_kernel(q, lab, n_lab, rs):
     return filled
 
 
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _bends_less(qa, xa, xb, xc, y, max_bend, normals, q_lo, P, cam_x, B, f, cx, cy, off):
+    # crossings at xa, xb (known orders qa, qa + s) and xc (order qa + 2 s, assumed; s the sign of max_bend):
+    # the disparity at xc continues the slope of xa -> xb within |max_bend| px per px (a wrong order bends it
+    # by a fringe or more)
+    s = 1.0 if max_bend > 0 else -1.0
+    if xb == xa:
+        return False
+    da = _order_disparity(qa, xa, y, normals, q_lo, P, cam_x, B, f, cx, cy, off)
+    db = _order_disparity(qa + s, xb, y, normals, q_lo, P, cam_x, B, f, cx, cy, off)
+    dc = _order_disparity(qa + 2 * s, xc, y, normals, q_lo, P, cam_x, B, f, cx, cy, off)
+    pred = db + (db - da) * (xc - xb) / (xb - xa)
+    return abs(dc - pred) <= abs(max_bend) * abs(xc - xb)  # NaN fails
+
+
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _disparity_kernel(psi, seg, side, q_cross, mod, min_mod, q_lo, normals, P, cam_x, B, f, cx, cy, off, z_lo, z_hi,
-                      out):
+                      xc, pol, rs, one_end_ratio, one_end_bend, out):
     h, w = psi.shape
     nq = normals.shape[0]
+    n = q_cross.size
+    one_end = one_end_ratio > 0 and xc.size == n
     d_lo = f * B / z_hi + off
     d_hi = f * B / z_lo + off
     for y in range(h):
@@ -541,12 +598,38 @@ def _disparity_kernel(psi, seg, side, q_cross, mod, min_mod, q_lo, normals, P, c
             # alone) errs by tenths of a millimetre against the projector's short baseline
             if a < 0 or mod[y, x] < min_mod or side[y, x] != 0:
                 continue
-            q0 = q_cross[a]
             p = psi[y, x]
-            if not (np.isfinite(q0) and np.isfinite(p)):
+            if not np.isfinite(p) or a + 1 >= n:
                 continue
-            # it must end on the next order (else it spans an edge or a dark gap)
-            if a + 1 >= q_cross.size or q_cross[a + 1] != q0 + 1.0:
+            q0, q1 = q_cross[a], q_cross[a + 1]
+            if np.isfinite(q0) and q1 == q0 + 1.0:
+                pass
+            elif one_end and np.isfinite(q0) and not np.isfinite(q1):
+                # one known end (the count stopped at the other, in the hair most often for noise): the
+                # half-period before it is closed between known orders, this one is as wide (a wider one
+                # hides a crossing, a narrower one ends on a stray), of the other polarity, and the depth
+                # at its far end continues their slope
+                if a - 1 < rs[y] or q_cross[a - 1] != q0 - 1.0 or pol[a + 1] == pol[a]:
+                    continue
+                r = (xc[a + 1] - xc[a]) / (xc[a] - xc[a - 1])
+                if not (r <= one_end_ratio and r * one_end_ratio >= 1.0):
+                    continue
+                if not _bends_less(q0 - 1.0, xc[a - 1], xc[a], xc[a + 1], float(y), one_end_bend,
+                                   normals, q_lo, P, cam_x, B, f, cx, cy, off):
+                    continue
+            elif one_end and not np.isfinite(q0) and np.isfinite(q1):
+                # the same, mirrored: its known end closes it, and the half-period after that is closed
+                if a + 2 >= rs[y + 1] or q_cross[a + 2] != q1 + 1.0 or pol[a + 1] == pol[a]:
+                    continue
+                r = (xc[a + 1] - xc[a]) / (xc[a + 2] - xc[a + 1])
+                if not (r <= one_end_ratio and r * one_end_ratio >= 1.0):
+                    continue
+                if not _bends_less(q1 + 1.0, xc[a + 2], xc[a + 1], xc[a], float(y), -one_end_bend,
+                                   normals, q_lo, P, cam_x, B, f, cx, cy, off):
+                    continue
+                q0 = q1 - 1.0
+            else:
+                # it must end on the next order (else it spans an edge or a dark gap)
                 continue
             k = int(q0) - q_lo
             if k < 0 or k + 1 >= nq:
@@ -571,15 +654,22 @@ def _disparity_kernel(psi, seg, side, q_cross, mod, min_mod, q_lo, normals, P, c
 
 
 def projector_disparity(model: ProjectorModel, phase: HalfPeriodPhase, orders: np.ndarray, modulation: np.ndarray,
-                        min_modulation: float, view: ViewGeometry, depth_range_mm: tuple[float, float]) -> np.ndarray:
+                        min_modulation: float, view: ViewGeometry, depth_range_mm: tuple[float, float],
+                        crossings: Crossings | None = None, one_end_ratio: float = 1.3,
+                        one_end_bend: float = 0.15) -> np.ndarray:
     """Depth from one rectified camera and the projector, as the stereo disparity it stands for.
 
     model : the projector in the rectified left frame.  phase : the view's half-period phase, on its
     rectified grid.  orders : (N,) its crossings' orders (:func:`crossing_orders`).  modulation : (H, W)
     the view's fringe modulation; pixels under ``min_modulation`` are not triangulated.
     view : the view's rectified camera.
-    Returns (H, W) float64 ``x_left - x_right`` px, NaN where the pixel has no closed half-period
-    between two known orders, or a depth outside ``depth_range_mm``.
+    crossings : the view's change-overs (those ``orders`` belong to).  Given, a half-period with one
+    known end (its other crossing has no order) is triangulated too when the half-period beside its
+    known end is closed between known orders, the two widths are within ``one_end_ratio`` of each
+    other, its crossings alternate in polarity, and the depth at its far end continues their slope
+    within ``one_end_bend`` px per px.  Without them (or ``one_end_ratio=0``) both ends must be known.
+    Returns (H, W) float64 ``x_left - x_right`` px, NaN where the pixel has no such half-period, or a
+    depth outside ``depth_range_mm``.
     """
     psi = phase.psi
     side = phase.side if phase.side is not None else np.zeros(psi.shape, np.int8)
@@ -591,11 +681,22 @@ def projector_disparity(model: ProjectorModel, phase: HalfPeriodPhase, orders: n
     fin = q[np.isfinite(q)]
     if fin.size == 0:
         return out
-    q_lo = int(fin.min())
+    if crossings is not None:
+        if len(crossings) != q.size or crossings.row_start.size != psi.shape[0] + 1:
+            raise ValueError(f"crossings must be the {q.size} change-overs of the phase's {psi.shape[0]} rows, "
+                             f"got {len(crossings)} on {crossings.row_start.size - 1}")
+        # contiguous, as the empty stand-ins below: one compiled kernel for both
+        xc = np.ascontiguousarray(crossings.x, np.float64)
+        pol = np.ascontiguousarray(crossings.polarity, np.int8)
+        rs = np.ascontiguousarray(crossings.row_start, np.int64)
+    else:
+        xc, pol, rs = np.zeros(0), np.zeros(0, np.int8), np.zeros(psi.shape[0] + 1, np.int64)
+    q_lo = int(fin.min()) - 1  # a half-period closed by a known order opens on the one below
     normals = _normal_table(model, q_lo, int(fin.max()) + 1)
     near, far = depth_range_mm
     out = _disparity_kernel(psi, phase.segment, side, q, mod, float(min_modulation), q_lo, normals,
-                            np.asarray(model.point, np.float64), *view.args(), float(near), float(far), out)
+                            np.asarray(model.point, np.float64), *view.args(), float(near), float(far),
+                            xc, pol, rs, float(one_end_ratio), float(one_end_bend), out)
     return out
 
 
@@ -680,6 +781,63 @@ def right_only_pixels(valid_right: np.ndarray, disp_right: np.ndarray, valid_lef
         raise ValueError("valid_right, disp_right and valid_left must share one (H, W) shape")
     return _right_only_kernel(vr, np.ascontiguousarray(disp_right, np.float64),
                               np.ascontiguousarray(valid_left, np.bool_), np.empty(vr.size, np.int64))
+
+
+def off_pencil_matches(model: ProjectorModel, points_rect: np.ndarray, match: np.ndarray, left: Crossings,
+                       min_off: float = 0.2, rows: int = 4) -> np.ndarray:
+    """(N_left,) bool: the matched change-overs in patches of pairs that sit off the projector's fringe planes.
+
+    A right pair lies on the plane of its fringe's order (within ``model.order_rms``); a pair slipped by
+    whole fringe periods triangulates elsewhere on its ray, and (on a pencil that can tell slips, see
+    :func:`slip_separation`) lands between planes.  One pair can land off by noise: a change-over is
+    flagged where it and most of the matched ones about it (``rows`` rows up and down, a half-period
+    along the row) land more than ``min_off`` half-periods (and 4 ``order_rms``) off.
+    points_rect : (N_left, 3) the matches' points in the rectified left frame, NaN where unmatched.
+    """
+    matched = np.asarray(match) >= 0
+    out = np.zeros(len(left), bool)
+    ok = np.flatnonzero(matched)
+    if ok.size == 0:
+        return out
+    # the order of the angle about the axis from its cosine and sine, whose common norm cancels
+    v = points_rect[ok] - model.point
+    a, b = v @ model.e1, v @ model.e2
+    c = model.coeffs
+    with np.errstate(invalid="ignore", divide="ignore"):
+        q = (c[0] * a + c[1] * b) / (c[2] * a + c[3] * b)
+    far_ok = np.abs(q - np.rint(q)) > max(min_off, 4.0 * model.order_rms)
+    if not far_ok.any():
+        return out
+    far = np.zeros(len(left), bool)
+    far[ok[far_ok]] = True
+    gap = np.diff(left.x[::7])  # a sample of the row gaps: the half-period
+    gap = gap[(np.diff(left.rows[::7]) == 0) & (gap > 0)] / 7.0
+    half = float(np.median(gap)) if gap.size else 4.0
+    _off_votes(left.x, left.row_start, left.rows, matched, far, np.flatnonzero(far), half, rows, out)
+    return out
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _off_votes(x, rs, rows_of, matched, far, cand, reach, rows, out):
+    # out[i] for the far change-overs i: most of the matched ones within ``rows`` rows and ``reach`` px
+    # along the row (rows sorted by x) are far too
+    nrows = rs.size - 1
+    for t in range(cand.size):
+        i = cand[t]
+        y = rows_of[i]
+        n_m = 0
+        n_f = 0
+        for r in range(max(0, y - rows), min(nrows, y + rows + 1)):
+            a, b = rs[r], rs[r + 1]
+            lo = np.searchsorted(x[a:b], x[i] - reach)
+            for k in range(a + lo, b):
+                if x[k] > x[i] + reach:
+                    break
+                if matched[k]:
+                    n_m += 1
+                    if far[k]:
+                        n_f += 1
+        out[i] = 2 * n_f > n_m
 
 
 def slip_separation(model: ProjectorModel, left: Crossings, right: Crossings, match: np.ndarray,

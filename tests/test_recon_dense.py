@@ -192,3 +192,14 @@ def test_match_dense_finds_the_shift_and_its_box(period, shift, seed):
     # no finite column at all: the empty box
     none = np.full(len(ca.x), -1, np.int64)
     assert match_dense(pa, ca, cb, pb, none, with_box=True)[2] == (0, 0, 0, 0) == finite_box(np.full((h, w), np.nan))
+    # matches dropped on some rows: redoing those rows of the first result gives the whole new result
+    fewer = match.copy()
+    cut = (ca.rows % 7 == 3) & (ca.x > 120) & (ca.x < 180)
+    fewer[cut] = -1
+    redo = np.unique(ca.rows[cut])
+    x_new, w_new = match_dense(pa, ca, cb, pb, fewer)
+    x_up, w_up = x_b.copy(), wgt.copy()
+    part = match_dense(pa, ca, cb, pb, fewer, True, redo, (x_up, w_up))
+    assert np.array_equal(x_up, x_new, equal_nan=True) and np.array_equal(w_up, w_new)
+    assert not np.array_equal(x_new, x_b, equal_nan=True)
+    assert part[2] == finite_box(np.where(np.isin(np.arange(h), redo)[:, None], x_new, np.nan))

@@ -165,7 +165,9 @@ def test_warm_up_frame_runs_every_stage(size, channels):
     frame = warm_up_frame(ar.rig, channels=channels)
     assert frame.left.size == size and frame.left.pos.ndim == (3 if channels == 3 else 2)
     res = reconstruct_frame(ar.rig, frame)
-    assert not res.warnings and res.axis is not None
+    # its fringes are drawn on the images, from no projector: no pencil fits them (warm_up_kernels
+    # compiles the single-camera stages), and that is the only warning
+    assert all("fringe planes do not fit" in w for w in res.warnings) and res.axis is not None
     assert len(res.cloud) > 0.3 * size[0] * size[1]
     from fringescan.core.fringes import fringe_maps
     assert fringe_maps(frame.left.pos, frame.left.neg, frame.left.white, faint_snr=7.5).averaged.any()
