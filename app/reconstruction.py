@@ -484,7 +484,7 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
                                             np.where(fit_ok[:, None], sparse_rect, np.nan), cross["left"])
             if projector is None and o.single_view:
                 warnings.append(f"frame {frame.index}: the projector's fringe planes do not fit the matched "
-                                "change-overs (subject moving during the triplet?): no single-camera points")
+                                "change-overs (wrong matches, or the subject moved): no single-camera points")
         if projector is not None:
             # whether the next frames may match against it
             projector = dataclasses.replace(projector, separation=slip_separation(projector, cross["left"], cross["right"],
