@@ -943,7 +943,8 @@ class ViewerSink:
         v.log_timings(rec, timings)
         v.log_counters(rec, self.counters.as_dict())
         for w in result.warnings:
-            v.log_message(rec, f"frame {frame.index}: {w}")
+            # the reconstruction's own warnings name their frame already
+            v.log_message(rec, w if w.startswith("frame ") else f"frame {frame.index}: {w}")
         self.logged += 1
         return latency_ms
 
