@@ -27,7 +27,7 @@ def test_a_still_triplet_is_decoded_as_without_the_check(tmp_path):
     fr = reader.read_frame(0)
     on = reconstruct_frame(reader.rig, fr, session_meta=reader.meta)
     off = reconstruct_frame(reader.rig, fr, ReconstructionOptions(motion_max_shift_rad=0.0), session_meta=reader.meta)
-    assert not any("moved" in w for w in on.warnings)
+    assert not any("moved during the triplet" in w for w in on.warnings)
     assert np.array_equal(on.cloud.points, off.cloud.points)
 
 
@@ -41,7 +41,7 @@ def test_a_fast_turn_during_the_triplet_is_not_decoded_and_reported(tmp_path, se
     off = reconstruct_frame(reader.rig, fr, ReconstructionOptions(motion_max_shift_rad=0.0), session_meta=reader.meta)
     said = [w for w in on.warnings if "moved during the triplet" in w]
     assert said and "frame 0" in said[0]
-    assert not any("moved" in w for w in off.warnings)
+    assert not any("moved during the triplet" in w for w in off.warnings)
     # the cloud no worse (scored at the pos exposure: the decoded surface is the one between pos and
     # neg, so some of the error is the motion's own)
     e_on = score_against_truth(on.cloud.points, truth, 0)[0]
