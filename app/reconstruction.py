@@ -20,7 +20,7 @@ import numpy as np
 
 from .core.axis import ProjectorAxis, estimate_axis, flat_scene, link_fringe_curves
 from .core.dense import DenseOptions, HalfPeriodPhase, half_period_phase, match_dense, smooth_disparity
-from .core.fringes import Crossings, find_crossings, fringe_maps, sine_lut_from_response
+from .core.fringes import Crossings, find_crossings, fringe_maps, sine_lut_from_response, white_noise
 from .core.fusion import attached, fuse_maps, left_right_consistent, remove_outliers, scattered
 from .core.localize import detect_face, finite_box, keep_rows, modulation_mask, region_from
 from .core.matching import MatchOptions, match_crossings, view_columns
@@ -85,6 +85,8 @@ class ReconstructionOptions:
         the half-period beside it and its far end agree (``projector_disparity``'s ``crossings``): a
         little more of the hair (0.1-1 point), but more points beyond 2 mm on some rigs (one of 70:
         0.08 -> 0.16%), so off unless asked for.
+    noise_aware_texture : the matcher's texture scales (``MatchOptions``) are raised to what the white
+        image's own noise makes two samples of one surface differ by (a dim frame; ``white_noise``).
     pencil_check : with the pencil fitted on the frame, unmatch the patches of stereo pairs whose points sit
         off its fringe planes (``off_pencil_matches``).
     min_slip_separation : an earlier frame's projector pencil is used to match (left, right and
@@ -111,6 +113,7 @@ class ReconstructionOptions:
     min_slip_separation: float = 0.2
     pencil_check: bool = True
     single_view_one_end: bool = False
+    noise_aware_texture: bool = True
     match: MatchOptions = field(default_factory=MatchOptions)
     dense_options: DenseOptions = field(default_factory=DenseOptions)
 
@@ -372,6 +375,15 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     f, B = rect.focal_px, rect.baseline_mm
     off = rect.cx_left - rect.cx_right
     mo = dataclasses.replace(o.match, disparity_range_px=(f * B / far + off, f * B / near + off))
+    if o.noise_aware_texture:
+        # the descriptors are gain-normalised: in a dim frame noise alone makes a pair's samples differ
+        # by about 1.13 sqrt(2) sigma / level; the texture cost must not count that against the pair
+        rel = np.nanmean([white_noise(views[c]["pos"], views[c]["neg"], views[c]["white"], regions[c].mask)
+                          for c in ("left", "right")])
+        if np.isfinite(rel):
+            floor_ = 1.13 * np.sqrt(2.0) * float(rel)
+            mo = dataclasses.replace(mo, texture_scale=max(mo.texture_scale, floor_),
+                                     coarse_texture_scale=max(mo.coarse_texture_scale, floor_))
     views_geo = {c: ViewGeometry(0.0 if c == "left" else B, B, f, rect.cx_left if c == "left" else rect.cx_right,
                                  rect.cy, off) for c in ("left", "right")}
     rows_l = cross["left"].rows

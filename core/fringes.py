@@ -195,6 +195,38 @@ def fringe_contrast(fm: FringeMaps, local: np.ndarray | None = None) -> float:
     return float(np.sqrt(2.0 * np.sum(d * d) * d.size) / den) if den > 0 else float("nan")
 
 
+def _gray_at(image: np.ndarray, ys: np.ndarray, xs: np.ndarray) -> np.ndarray:
+    # gray(image)[ys, xs] without converting the whole image
+    a = np.asarray(image)[ys, xs].astype(np.float64)
+    return a @ np.array([0.299, 0.587, 0.114]) if a.ndim == 2 else a
+
+
+def white_noise(pos: np.ndarray, neg: np.ndarray, white: np.ndarray, mask: np.ndarray, samples: int = 20000) -> float:
+    """The white image's noise relative to its level on ``mask`` (a fraction; NaN with too few pixels).
+
+    ``pos + neg`` is the scene under fringe-free light, a fixed fraction ``k`` of the white image (plus
+    a black level): ``pos + neg - (a + k white)``, the line fitted over the samples, holds neither
+    fringes nor texture, only the three images' noise (``(2 + k^2) sigma^2``), read by its median
+    absolute deviation (a moved patch or a saturated one barely counts).
+    """
+    ys, xs = np.nonzero(np.asarray(mask, bool))
+    if ys.size < 100:
+        return float("nan")
+    step = max(1, ys.size // samples)
+    ys, xs = ys[::step], xs[::step]
+    p, n, w = (_gray_at(a, ys, xs) for a in (pos, neg, white))
+    lit = w > 0
+    if lit.sum() < 100:
+        return float("nan")
+    p, n, w = p[lit], n[lit], w[lit]
+    # pos + neg = a + k white: k the projector's mean over its white plus the ambient's share, a the
+    # camera's black level (twice in pos + neg, once in white)
+    k, a = np.polyfit(w, p + n, 1)
+    r = p + n - (a + k * w)
+    sigma = 1.4826 * float(np.median(np.abs(r - np.median(r)))) / np.sqrt(2.0 + k * k)
+    return sigma / float(np.median(w))
+
+
 def diff_noise(fm: FringeMaps, faint: tuple[float, float] = (0.01, 0.1), local: np.ndarray | None = None) -> float:
     """Noise of ``pos - neg`` (grey levels, one sigma, as the row-to-row differences of the view see
     it: a rectified view's interpolation lowers it), where the fringes are lit but faint (local
