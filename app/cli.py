@@ -11,6 +11,31 @@ import sys
 # slower registration); the hot loops are numba/OpenCV. Set the variable to override.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
+
+def keep_freed_memory() -> bool:
+    """Let glibc keep freed memory for the next frame instead of handing it back to the kernel.
+
+    Every frame allocates and frees the same tens of MB (full-grid maps); by default glibc returns
+    them (large blocks are mmap'd, and each thread's arena has its own 64 MB heaps) and the next frame
+    faults every page back in: in a VM that cost 20-60 ms CPU per 38 MB map, up to 100 ms of a head
+    frame.  One arena, blocks up to 32 MB from the heap, no trimming: the process keeps its peak
+    footprint.  Call before threads start; True where the C library has ``mallopt`` (glibc)."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    M_TRIM_THRESHOLD, M_MMAP_THRESHOLD, M_ARENA_MAX = -1, -3, -8
+    return bool(mallopt(M_ARENA_MAX, 1) & mallopt(M_MMAP_THRESHOLD, 32 * 2**20)
+                & mallopt(M_TRIM_THRESHOLD, 2**31 - 1))
+
+
+if os.environ.get("FRINGESCAN_GLIBC_DEFAULTS") != "1":
+    keep_freed_memory()
+
 # Each module defines `add_parser(subparsers)` and `run(args) -> int`; imported lazily so that
 # `fringescan simulate` does not pay for Rerun or harvesters.
 COMMANDS = {

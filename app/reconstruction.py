@@ -378,8 +378,8 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     if o.noise_aware_texture:
         # the descriptors are gain-normalised: in a dim frame noise alone makes a pair's samples differ
         # by about 1.13 sqrt(2) sigma / level; the texture cost must not count that against the pair
-        rel = np.nanmean([white_noise(views[c]["pos"], views[c]["neg"], views[c]["white"], regions[c].mask)
-                          for c in ("left", "right")])
+        noise = per_view(lambda c: white_noise(views[c]["pos"], views[c]["neg"], views[c]["white"], regions[c].mask))
+        rel = np.nanmean([noise["left"], noise["right"]])
         if np.isfinite(rel):
             floor_ = 1.13 * np.sqrt(2.0) * float(rel)
             mo = dataclasses.replace(mo, texture_scale=max(mo.texture_scale, floor_),

@@ -209,11 +209,11 @@ def white_noise(pos: np.ndarray, neg: np.ndarray, white: np.ndarray, mask: np.nd
     fringes nor texture, only the three images' noise (``(2 + k^2) sigma^2``), read by its median
     absolute deviation (a moved patch or a saturated one barely counts).
     """
-    ys, xs = np.nonzero(np.asarray(mask, bool))
-    if ys.size < 100:
+    mask = np.asarray(mask, bool)
+    idx = np.flatnonzero(mask)  # one index array, not two: the same samples, half the time
+    if idx.size < 100:
         return float("nan")
-    step = max(1, ys.size // samples)
-    ys, xs = ys[::step], xs[::step]
+    ys, xs = np.divmod(idx[::max(1, idx.size // samples)], mask.shape[1])
     p, n, w = (_gray_at(a, ys, xs) for a in (pos, neg, white))
     lit = w > 0
     if lit.sum() < 100:
