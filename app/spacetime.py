@@ -53,7 +53,7 @@ class TemporalOptions:
     bias_px : width (camera pixels) of the smooth range correction of registered frames against the
         newest one (0: none); residuals beyond ``bias_clip_mm`` do not enter it.
     temporal_gate_mm : floor of the gate for registered earlier samples against the newest frame, mm
-        (their gate is ``max(temporal_gate_mm, gate_sigmas * noise)``: tighter than the frame's own).
+        (their gate is ``max(temporal_gate_mm, gate_sigmas * noise)``: tighter than the frame's own; see ``local_gate``).
     fill_max_spread_mm : an earlier frame fills the newest frame's holes only if its registered samples
         agree with the newest frame to this robust spread (MAD; or twice the frame's noise if larger), mm;
         and only as far as the range correction (``bias_px``) reaches from the newest frame's data.
@@ -101,6 +101,11 @@ class TemporalOptions:
         extrapolated, and at a grazing face border steeply (on the static head the HR pixels half a camera
         pixel out had 0.22 mm RMS, the border samples 0.14).  0.5 keeps the HR pixel nearest to a border
         sample beyond it (1/6 camera px out on the 1.5x grid: the border's coverage) and drops those farther.
+    local_gate : the temporal gate is also ``gate_sigmas`` times the local spread of the frame's residuals
+        against the newest one (``_smooth_bias``; 8 px around the sample), where that is wider: the frame's
+        own noise scale comes from its smoothed map and misses the frame-to-frame noise of faint or border
+        pixels (static head: 0.04 mm RMS inside, 0.28 at averaged border pixels), whose samples the 0.3 mm
+        gate dropped instead of averaging.
     merge_views : average each HR point with the other camera's HR map at its projection there, where that one
         holds a point within the temporal gate (as the spatial cloud averages the two views).
     cpd, superres : options of the two stages.
@@ -139,6 +144,7 @@ class TemporalOptions:
     carry_min_samples: int = 3
     carry_stride: int = 3
     reach_hr_px: float = 0.5
+    local_gate: bool = True
     merge_views: bool = True
     # 1000 points query the k-d tree faster on one thread than the threads take to start
     cpd: CPDOptions = field(default_factory=lambda: CPDOptions(workers=1))
@@ -435,6 +441,11 @@ class TemporalFuser:
                 spread = float(1.4826 * np.median(np.abs(resid[fin]))) if fin.sum() >= 16 else np.inf
                 report.spread_mm.setdefault(cam, []).append(spread)
                 tgate = max(opt.temporal_gate_mm, opt.gate_sigmas * report.noise_mm[cam])
+                if opt.local_gate:
+                    # where the residuals scatter more (faint hair, a map border: noise that the frame's own
+                    # scale, read off its spatially smoothed map, does not see) the gate widens with them
+                    tgate = np.maximum(tgate, opt.gate_sigmas * np.where(np.isfinite(local_spread),
+                                                                         local_spread, 0.0))
                 # a hole is filled only by a well-registered frame, only as far as the range correction
                 # measured against the newest frame reaches (beyond it the motion field is extrapolated), and
                 # only where that frame agrees with the newest one around the hole too (where the motion is
