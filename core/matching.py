@@ -98,6 +98,9 @@ class MatchOptions:
     edge_slides : unmatch regions that slid whole periods against the edge of the right view
         (:func:`unmatch_edge_slides`); with ``beyond_view`` also the matches that a run on their row
         puts beyond that edge (:func:`unmatch_beyond_view`).
+    join_slips : move back by whole periods the small regions that meet a much larger one with a jump
+        of whole periods along most of their boundary (:func:`join_slipped_regions`): where the texture
+        cannot tell a fringe from the next, the surface's continuity can.
     wide_order_search : the order corrections of the row passes and of the grown matches weigh every
         shift by whole periods that stays on the rows, not only the near ones: a large surface of smooth
         texture, or one only partly in the other view, can slide by tens of periods as a whole.  A
@@ -121,6 +124,7 @@ class MatchOptions:
     order_z_threshold: float = 4.0
     edge_slides: bool = True
     beyond_view: bool = True
+    join_slips: bool = True
     wide_order_search: bool = True
     wide_min_share: float = 0.2
     wide_cost_ratio: float = 0.7
@@ -1088,6 +1092,8 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
         m2, _ = unmatch_edge_slides(left, right, m2, labels, feats[0], right_view, curve_order=curves, regions=regions)
         if o.beyond_view:
             m2, _ = unmatch_beyond_view(left, right, m2, feats[0], right_view)
+    if o.join_slips:
+        m2, _ = join_slipped_regions(left, right, m2, labels, feats[0], curve_order=curves)
     prior2 = disparity_prior(left, right, m2, labels, cols_radius_widths=0.75, widths=feats[0], need=m2 >= 0,
                              curve_order=curves, map_rows=map_rows)
     ok = m2 >= 0
@@ -1336,6 +1342,70 @@ def unmatch_edge_slides(left: Crossings, right: Crossings, match: np.ndarray, la
             break
         reg = np.where(match >= 0, reg, -1)
     return match, dropped
+
+
+def join_slipped_regions(left: Crossings, right: Crossings, match: np.ndarray, labels: np.ndarray,
+                         widths: np.ndarray, curve_order: np.ndarray | CurveOrder | None = None,
+                         min_ratio: float = 4.0, min_boundary: int = 8, min_share: float = 0.7,
+                         max_periods: int = 3, max_passes: int = 3) -> tuple[np.ndarray, int]:
+    """Move back the small regions of matches that slid whole fringe periods against a larger surface.
+
+    Where the texture is faint (a smooth wall, a sphere, skin) a row matcher can pair a patch of
+    change-overs one or more periods off, and the texture pooled over the patch
+    (:func:`correct_fringe_order`) may not tell either.  Such a patch is a region of its own
+    (:func:`match_regions`).  Across a row from a match of a larger region to one of the patch, a
+    continuous surface passes as many right change-overs as left ones; the patch's partners are off
+    that count by the same even number (two per period) all along the boundary, where a real depth
+    edge (a nose over a cheek) hides a varying number.  A region meeting regions ``min_ratio`` times
+    larger on at least ``min_boundary`` row neighbours, ``min_share`` of them off by one even count
+    (at most ``max_periods`` periods), moves its partners back by it; partners that would leave the row,
+    or right change-overs then claimed twice, are unmatched.  Repeated (``max_passes``) for patches
+    that only meet the large surface once their neighbour has joined it.
+
+    widths : (N_left,) local half-periods, px (for :func:`match_regions`).
+    Returns (match, number of left crossings moved).
+    """
+    match = np.asarray(match, np.int64).copy()
+    rs = right.row_start
+    moved_total = 0
+    for _ in range(max_passes):
+        reg = match_regions(left, right, match, labels, widths, curve_order=curve_order)
+        if reg.max() < 1:
+            break
+        size = np.bincount(reg[reg >= 0])
+        a, b, _ = _region_boundaries(match, left.row_start, reg, left.x, right.x)
+        if a.size == 0:
+            break
+        # right change-overs passed beyond the left ones from a to b on the row: 0 on a continuous surface
+        extra = (match[b] - match[a]) - (b - a)
+        # each boundary from both sides: how far the smaller region's partners sit off the count
+        small = np.concatenate([reg[b], reg[a]])
+        big = np.concatenate([reg[a], reg[b]])
+        off = np.concatenate([extra, -extra])
+        keep = size[big] >= min_ratio * size[small]
+        small, off = small[keep], off[keep]
+        if small.size == 0:
+            break
+        slid = (off != 0) & (off % 2 == 0) & (np.abs(off) <= 2 * max_periods)
+        nreg = size.size
+        n_bound = np.bincount(small, minlength=nreg)
+        votes = np.zeros((nreg, 2 * max_periods + 1), np.int64)
+        np.add.at(votes, (small[slid], off[slid] // 2 + max_periods), 1)
+        best = np.argmax(votes, axis=1)
+        ok_reg = (n_bound >= min_boundary) & (votes[np.arange(nreg), best] >= min_share * n_bound)
+        if not ok_reg.any():
+            break
+        back = np.where(ok_reg, 2 * (best - max_periods), 0)  # right change-overs each partner moves back
+        movers = np.flatnonzero((reg >= 0) & ok_reg[np.maximum(reg, 0)])
+        new = match[movers] - back[reg[movers]]
+        rows = left.rows[movers]
+        inside = (new >= rs[rows]) & (new < rs[rows + 1])
+        match[movers] = np.where(inside, new, -1)
+        moved_total += int(np.count_nonzero(inside))
+        # a right change-over claimed twice (the moved patch now overlaps its neighbour) is ambiguous
+        twice = np.bincount(match[match >= 0], minlength=len(right)) > 1
+        match[(match >= 0) & twice[np.maximum(match, 0)]] = -1
+    return match, moved_total
 
 
 def unmatch_beyond_view(left: Crossings, right: Crossings, match: np.ndarray, widths: np.ndarray,
