@@ -1359,7 +1359,7 @@ def join_slipped_regions(left: Crossings, right: Crossings, match: np.ndarray, l
     edge (a nose over a cheek) hides a varying number.  A region meeting regions ``min_ratio`` times
     larger on at least ``min_boundary`` row neighbours, ``min_share`` of them off by one even count
     (at most ``max_periods`` periods), moves its partners back by it; partners that would leave the row,
-    or right change-overs then claimed twice, are unmatched.  Repeated (``max_passes``) for patches
+    or take a right change-over another match holds, are unmatched.  Repeated (``max_passes``) for patches
     that only meet the large surface once their neighbour has joined it.
 
     widths : (N_left,) local half-periods, px (for :func:`match_regions`).
@@ -1402,9 +1402,11 @@ def join_slipped_regions(left: Crossings, right: Crossings, match: np.ndarray, l
         inside = (new >= rs[rows]) & (new < rs[rows + 1])
         match[movers] = np.where(inside, new, -1)
         moved_total += int(np.count_nonzero(inside))
-        # a right change-over claimed twice (the moved patch now overlaps its neighbour) is ambiguous
+        # a right change-over claimed twice (the moved patch now overlaps its neighbour): the neighbour keeps it
         twice = np.bincount(match[match >= 0], minlength=len(right)) > 1
-        match[(match >= 0) & twice[np.maximum(match, 0)]] = -1
+        lost = movers[(match[movers] >= 0) & twice[np.maximum(match[movers], 0)]]
+        match[lost] = -1
+        moved_total -= lost.size
     return match, moved_total
 
 
