@@ -1093,7 +1093,8 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
         if o.beyond_view:
             m2, _ = unmatch_beyond_view(left, right, m2, feats[0], right_view)
     if o.join_slips:
-        m2, _ = join_slipped_regions(left, right, m2, labels, feats[0], curve_order=curves)
+        m2, _ = join_slipped_regions(left, right, m2, labels, feats[0], curve_order=curves,
+                                     whites=(white_left, white_right))
     prior2 = disparity_prior(left, right, m2, labels, cols_radius_widths=0.75, widths=feats[0], need=m2 >= 0,
                              curve_order=curves, map_rows=map_rows)
     ok = m2 >= 0
@@ -1347,7 +1348,9 @@ def unmatch_edge_slides(left: Crossings, right: Crossings, match: np.ndarray, la
 def join_slipped_regions(left: Crossings, right: Crossings, match: np.ndarray, labels: np.ndarray,
                          widths: np.ndarray, curve_order: np.ndarray | CurveOrder | None = None,
                          min_ratio: float = 4.0, min_boundary: int = 8, min_share: float = 0.7,
-                         max_periods: int = 3, max_passes: int = 3) -> tuple[np.ndarray, int]:
+                         max_periods: int = 3, max_passes: int = 3,
+                         whites: tuple[np.ndarray, np.ndarray] | None = None,
+                         texture_z: float = 3.0) -> tuple[np.ndarray, int]:
     """Move back the small regions of matches that slid whole fringe periods against a larger surface.
 
     Where the texture is faint (a smooth wall, a sphere, skin) a row matcher can pair a patch of
@@ -1361,6 +1364,11 @@ def join_slipped_regions(left: Crossings, right: Crossings, match: np.ndarray, l
     (at most ``max_periods`` periods), moves its partners back by it; partners that would leave the row,
     or take a right change-over another match holds, are unmatched.  Repeated (``max_passes``) for patches
     that only meet the large surface once their neighbour has joined it.
+
+    A real edge that hides the same whole number of periods on every row looks the same; where the
+    texture can tell, it decides: with ``whites`` (the rectified white images, left and right) a region
+    stays where the white image around its crossings matches the partners it has better than the moved
+    ones by ``texture_z`` standard errors (7 px along the row, gain-normalised).
 
     widths : (N_left,) local half-periods, px (for :func:`match_regions`).
     Returns (match, number of left crossings moved).
@@ -1400,6 +1408,20 @@ def join_slipped_regions(left: Crossings, right: Crossings, match: np.ndarray, l
         new = match[movers] - back[reg[movers]]
         rows = left.rows[movers]
         inside = (new >= rs[rows]) & (new < rs[rows + 1])
+        if whites is not None:
+            # the texture's word: per region, the paired window costs at the moved partners against the kept ones
+            sel = np.flatnonzero(inside)
+            worse = _window_cost(whites, left.x[movers[sel]], right.x[new[sel]], rows[sel]) - \
+                _window_cost(whites, left.x[movers[sel]], right.x[match[movers[sel]]], rows[sel])
+            r_sel = reg[movers[sel]]
+            n = np.bincount(r_sel, minlength=nreg).astype(np.float64)
+            mean = np.bincount(r_sel, worse, minlength=nreg) / np.maximum(n, 1)
+            var = np.bincount(r_sel, worse ** 2, minlength=nreg) / np.maximum(n, 1) - mean ** 2
+            keep_reg = (n >= 2) & (mean > texture_z * np.sqrt(np.maximum(var, 0) / np.maximum(n, 1)))
+            stay = keep_reg[reg[movers]]
+            movers, new, rows, inside = movers[~stay], new[~stay], rows[~stay], inside[~stay]
+            if movers.size == 0:
+                break
         match[movers] = np.where(inside, new, -1)
         moved_total += int(np.count_nonzero(inside))
         # a right change-over claimed twice (the moved patch now overlaps its neighbour): the neighbour keeps it
@@ -1408,6 +1430,33 @@ def join_slipped_regions(left: Crossings, right: Crossings, match: np.ndarray, l
         match[lost] = -1
         moved_total -= lost.size
     return match, moved_total
+
+
+def _window_cost(whites: tuple[np.ndarray, np.ndarray], xl: np.ndarray, xr: np.ndarray, rows: np.ndarray,
+                 half: int = 3) -> np.ndarray:
+    """(N,) 1 - normalised correlation of the white images along the row, 2 half + 1 px about each left
+    column ``xl`` and right column ``xr`` (linear interpolation; 1 where a window is flat or leaves the image)."""
+    t = np.arange(-half, half + 1, dtype=np.float64)[None, :]
+
+    def sample(img, x):
+        img = np.asarray(img, np.float32)
+        if img.ndim == 3:
+            img = img.mean(axis=2)
+        w = img.shape[1]
+        xs = x[:, None] + t
+        x0 = np.clip(np.floor(xs).astype(np.int64), 0, w - 2)
+        fr = np.clip(xs - x0, 0.0, 1.0)
+        y = np.clip(rows, 0, img.shape[0] - 1)[:, None]
+        v = img[y, x0] * (1 - fr) + img[y, x0 + 1] * fr
+        v = v - v.mean(axis=1, keepdims=True)
+        return v, (xs >= 0).all(axis=1) & (xs <= w - 1).all(axis=1)
+
+    a, ok_a = sample(whites[0], np.asarray(xl, np.float64))
+    b, ok_b = sample(whites[1], np.asarray(xr, np.float64))
+    den = np.sqrt((a * a).sum(axis=1) * (b * b).sum(axis=1))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ncc = np.where((den > 1e-6) & ok_a & ok_b, (a * b).sum(axis=1) / den, 0.0)
+    return 1.0 - ncc
 
 
 def unmatch_beyond_view(left: Crossings, right: Crossings, match: np.ndarray, widths: np.ndarray,

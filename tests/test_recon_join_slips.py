@@ -80,6 +80,45 @@ def test_a_real_depth_edge_is_left_alone(seed):
     assert moved > 0
 
 
+def _whites(left, truth_match, rows: tuple[int, int], cols: tuple[int, int], periods: int, w: int = 520,
+            seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Rectified white images of a textured surface whose right view sees the patch (rows, crossing
+    columns) ``periods`` periods further along (``truth_match``: its true partners)."""
+    rng = np.random.default_rng(seed)
+    f, ph = rng.uniform(0.5, 1.6, 6), rng.uniform(0, 2 * np.pi, 6)
+
+    def tex(u):
+        return 100.0 + 12.0 * np.sin(f[:, None, None] * u[None] + ph[:, None, None]).sum(axis=0)
+
+    h = left.row_start.size - 1
+    x = np.arange(w, dtype=np.float64)[None, :].repeat(h, 0)
+    u_left = (x - 20.0) / 10.0  # the left crossing index along the row (the surface coordinate)
+    j = (x - 5.0) / 8.0
+    y = np.arange(h)[:, None]
+    band = (y >= rows[0]) & (y < rows[1]) & (j >= cols[0] + 2 * periods) & (j < cols[1] + 2 * periods)
+    u_right = np.where(band, j - 2 * periods, j)
+    return tex(u_left).astype(np.float32), tex(u_right).astype(np.float32)
+
+
+def test_the_texture_keeps_a_patch_that_a_real_edge_offsets():
+    # an edge hiding one period on every row of a patch, with texture that shows it: the count alone
+    # would move the patch (see the control above), the white images keep it
+    left, right, true = _rows(0)
+    labels = link_fringe_curves(left.x, left.polarity, left.row_start)
+    actual = _slide(left, true, (12, 22), (20, 30), 1)
+    whites = _whites(left, actual, (12, 22), (20, 30), 1)
+    _, moved = join_slipped_regions(left, right, actual, labels, local_widths(left))
+    assert moved == 100
+    out, moved = join_slipped_regions(left, right, actual, labels, local_widths(left), whites=whites)
+    assert moved == 0
+    np.testing.assert_array_equal(out, actual)
+    # and a patch that slid on this texture still moves back: the texture agrees
+    whites = _whites(left, true, (12, 22), (20, 30), 0)
+    out, moved = join_slipped_regions(left, right, actual, labels, local_widths(left), whites=whites)
+    assert moved == 100
+    np.testing.assert_array_equal(out, true)
+
+
 def test_a_patch_too_far_or_too_large_is_left_alone():
     left, right, true = _rows(0)
     labels = link_fringe_curves(left.x, left.polarity, left.row_start)
