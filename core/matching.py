@@ -1089,12 +1089,16 @@ def match_crossings(left: Crossings, right: Crossings, white_left: np.ndarray, w
         if right_view is None:
             hr, wr = np.asarray(white_right).shape[:2]
             right_view = (np.zeros(hr), np.full(hr, wr - 1.0))
-        m2, _ = unmatch_edge_slides(left, right, m2, labels, feats[0], right_view, curve_order=curves, regions=regions)
+        m2, dropped = unmatch_edge_slides(left, right, m2, labels, feats[0], right_view, curve_order=curves,
+                                          regions=regions)
         if o.beyond_view:
-            m2, _ = unmatch_beyond_view(left, right, m2, feats[0], right_view)
+            m2, beyond = unmatch_beyond_view(left, right, m2, feats[0], right_view)
+            dropped += beyond
+        if dropped:
+            regions = None  # of other matches now
     if o.join_slips:
         m2, _ = join_slipped_regions(left, right, m2, labels, feats[0], curve_order=curves,
-                                     whites=(white_left, white_right))
+                                     whites=(white_left, white_right), regions=regions)
     prior2 = disparity_prior(left, right, m2, labels, cols_radius_widths=0.75, widths=feats[0], need=m2 >= 0,
                              curve_order=curves, map_rows=map_rows)
     ok = m2 >= 0
@@ -1350,7 +1354,7 @@ def join_slipped_regions(left: Crossings, right: Crossings, match: np.ndarray, l
                          min_ratio: float = 4.0, min_boundary: int = 8, min_share: float = 0.7,
                          max_periods: int = 3, max_passes: int = 3,
                          whites: tuple[np.ndarray, np.ndarray] | None = None,
-                         texture_z: float = 3.0) -> tuple[np.ndarray, int]:
+                         texture_z: float = 3.0, regions: np.ndarray | None = None) -> tuple[np.ndarray, int]:
     """Move back the small regions of matches that slid whole fringe periods against a larger surface.
 
     Where the texture is faint (a smooth wall, a sphere, skin) a row matcher can pair a patch of
@@ -1371,13 +1375,15 @@ def join_slipped_regions(left: Crossings, right: Crossings, match: np.ndarray, l
     ones by ``texture_z`` standard errors (7 px along the row, gain-normalised).
 
     widths : (N_left,) local half-periods, px (for :func:`match_regions`).
+    regions : optional :func:`match_regions` of ``match`` (with these labels and widths) when the caller has it.
     Returns (match, number of left crossings moved).
     """
     match = np.asarray(match, np.int64).copy()
     rs = right.row_start
     moved_total = 0
-    for _ in range(max_passes):
-        reg = match_regions(left, right, match, labels, widths, curve_order=curve_order)
+    for p in range(max_passes):
+        reg = regions if p == 0 and regions is not None else \
+            match_regions(left, right, match, labels, widths, curve_order=curve_order)
         if reg.max() < 1:
             break
         size = np.bincount(reg[reg >= 0])
@@ -1411,8 +1417,9 @@ def join_slipped_regions(left: Crossings, right: Crossings, match: np.ndarray, l
         if whites is not None:
             # the texture's word: per region, the paired window costs at the moved partners against the kept ones
             sel = np.flatnonzero(inside)
-            worse = _window_cost(whites, left.x[movers[sel]], right.x[new[sel]], rows[sel]) - \
-                _window_cost(whites, left.x[movers[sel]], right.x[match[movers[sel]]], rows[sel])
+            around = _row_windows(whites[0], left.x[movers[sel]], rows[sel])
+            worse = _window_cost(around, _row_windows(whites[1], right.x[new[sel]], rows[sel])) - \
+                _window_cost(around, _row_windows(whites[1], right.x[match[movers[sel]]], rows[sel]))
             r_sel = reg[movers[sel]]
             n = np.bincount(r_sel, minlength=nreg).astype(np.float64)
             mean = np.bincount(r_sel, worse, minlength=nreg) / np.maximum(n, 1)
@@ -1432,27 +1439,24 @@ def join_slipped_regions(left: Crossings, right: Crossings, match: np.ndarray, l
     return match, moved_total
 
 
-def _window_cost(whites: tuple[np.ndarray, np.ndarray], xl: np.ndarray, xr: np.ndarray, rows: np.ndarray,
-                 half: int = 3) -> np.ndarray:
-    """(N,) 1 - normalised correlation of the white images along the row, 2 half + 1 px about each left
-    column ``xl`` and right column ``xr`` (linear interpolation; 1 where a window is flat or leaves the image)."""
-    t = np.arange(-half, half + 1, dtype=np.float64)[None, :]
+def _row_windows(img: np.ndarray, x: np.ndarray, rows: np.ndarray, half: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 2 half + 1) the image along each row ``rows`` about column ``x`` (linear interpolation), less its
+    mean; (N,) bool: the window lies inside the image."""
+    img = np.asarray(img, np.float32)
+    if img.ndim == 3:
+        img = img.mean(axis=2)
+    w = img.shape[1]
+    xs = np.asarray(x, np.float64)[:, None] + np.arange(-half, half + 1, dtype=np.float64)[None, :]
+    x0 = np.clip(np.floor(xs).astype(np.int64), 0, w - 2)
+    fr = np.clip(xs - x0, 0.0, 1.0)
+    y = np.clip(rows, 0, img.shape[0] - 1)[:, None]
+    v = img[y, x0] * (1 - fr) + img[y, x0 + 1] * fr
+    return v - v.mean(axis=1, keepdims=True), (xs >= 0).all(axis=1) & (xs <= w - 1).all(axis=1)
 
-    def sample(img, x):
-        img = np.asarray(img, np.float32)
-        if img.ndim == 3:
-            img = img.mean(axis=2)
-        w = img.shape[1]
-        xs = x[:, None] + t
-        x0 = np.clip(np.floor(xs).astype(np.int64), 0, w - 2)
-        fr = np.clip(xs - x0, 0.0, 1.0)
-        y = np.clip(rows, 0, img.shape[0] - 1)[:, None]
-        v = img[y, x0] * (1 - fr) + img[y, x0 + 1] * fr
-        v = v - v.mean(axis=1, keepdims=True)
-        return v, (xs >= 0).all(axis=1) & (xs <= w - 1).all(axis=1)
 
-    a, ok_a = sample(whites[0], np.asarray(xl, np.float64))
-    b, ok_b = sample(whites[1], np.asarray(xr, np.float64))
+def _window_cost(left: tuple[np.ndarray, np.ndarray], right: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """(N,) 1 - normalised correlation of two sets of :func:`_row_windows` (1 where one is flat or outside)."""
+    (a, ok_a), (b, ok_b) = left, right
     den = np.sqrt((a * a).sum(axis=1) * (b * b).sum(axis=1))
     with np.errstate(invalid="ignore", divide="ignore"):
         ncc = np.where((den > 1e-6) & ok_a & ok_b, (a * b).sum(axis=1) / den, 0.0)
