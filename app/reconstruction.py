@@ -21,7 +21,7 @@ import numpy as np
 from .core.axis import ProjectorAxis, estimate_axis, flat_scene, link_fringe_curves
 from .core.dense import DenseOptions, HalfPeriodPhase, half_period_phase, match_dense, smooth_disparity
 from .core.fringes import Crossings, find_crossings, fringe_maps, sine_lut_from_response, white_noise
-from .core.fusion import attached, fuse_maps, left_right_consistent, remove_outliers, scattered
+from .core.fusion import attached, detached_single, fuse_maps, left_right_consistent, remove_outliers, scattered
 from .core.localize import detect_face, finite_box, keep_rows, modulation_mask, region_from
 from .core.matching import MatchOptions, match_crossings, view_columns
 from .core.motion import triplet_motion
@@ -85,6 +85,8 @@ class ReconstructionOptions:
         the half-period beside it and its far end agree (``projector_disparity``'s ``crossings``): a
         little more of the hair (0.1-1 point), but more points beyond 2 mm on some rigs (one of 70:
         0.08 -> 0.16%), so off unless asked for.
+    single_view_attached : drop the single-view areas that meet the stereo surface along many rows and
+        continue it on almost none (``detached_single``): fringe orders counted a fringe off.
     noise_aware_texture : the matcher's texture scales (``MatchOptions``) are raised to what the white
         image's own noise makes two samples of one surface differ by (a dim frame; ``white_noise``).
     pencil_check : with the pencil fitted on the frame, unmatch the patches of stereo pairs whose points sit
@@ -113,6 +115,7 @@ class ReconstructionOptions:
     min_slip_separation: float = 0.2
     pencil_check: bool = True
     single_view_one_end: bool = False
+    single_view_attached: bool = True
     noise_aware_texture: bool = True
     match: MatchOptions = field(default_factory=MatchOptions)
     dense_options: DenseOptions = field(default_factory=DenseOptions)
@@ -561,14 +564,19 @@ def reconstruct_frame(rig: Rig, frame: StereoFrame, options: ReconstructionOptio
     raw = {"left": xs - xr_of_l[sl], "right": xl_of_r[sl] - xs}
     wgt = {"left": w_l[sl], "right": w_r[sl]}
     only = {}
-    for c in single:
+
+    def with_single(c: str) -> None:
         # where the stereo match found nothing, the camera-projector depth (weighed as one view's phase)
         sv = single[c][sl]
         only[c] = np.isnan(raw[c]) & np.isfinite(sv)
+        if o.single_view_attached:
+            only[c] &= ~detached_single(raw[c], sv, only[c])
         raw[c] = np.where(only[c], sv, raw[c])
         wgt[c] = np.where(only[c], ph[c].weight[sl], wgt[c])
 
     def smoothed(c: str) -> np.ndarray:
+        if c in single:
+            with_single(c)
         # a pixel on a jump stays only where it continues the kept surface (not the rim of a dropped island)
         disp = smooth_disparity(remove_outliers(raw[c], attach_px=do.edge_px), wgt[c], do.smooth_radius_px,
                                 do.edge_px, do.smooth_order)

@@ -230,6 +230,97 @@ def scattered(raw: np.ndarray, smooth: np.ndarray, faint: np.ndarray, fb: float,
     return out
 
 
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _touch_kernel(stereo, single, lab, state, max_gap, tol, touch, cont):
+    # along each row, every run of a pending area's pixels (state 0) that ends within max_gap pixels of the
+    # surface (a stereo pixel, or a pixel of an area that joined it: state 1), with only empty pixels (or a
+    # dropped area's: state 2) between: one touch of its label, continuous when the run's end, extrapolated
+    # at the run's own slope across the gap, lands within tol of the surface's disparity
+    h, w = lab.shape
+    for y in range(h):
+        for x in range(w):
+            c = lab[y, x]
+            if c == 0 or state[c] != 0:
+                continue
+            for step in (-1, 1):
+                nx = x + step
+                if 0 <= nx < w and lab[y, nx] == c:
+                    continue  # not this run's end on that side
+                # the run's slope over up to 3 of its own pixels behind the end (0 for a single pixel)
+                k = 0
+                while k < 3 and 0 <= x - step * (k + 1) < w and lab[y, x - step * (k + 1)] == c:
+                    k += 1
+                slope = (single[y, x] - single[y, x - step * k]) / k if k > 0 else 0.0
+                for g in range(1, max_gap + 1):
+                    qx = x + step * g
+                    if qx < 0 or qx >= w:
+                        break
+                    q = lab[y, qx]
+                    if q != 0 and state[q] == 0:
+                        break  # another pending area (or this one) first
+                    if q != 0 and state[q] == 2:
+                        continue  # dropped: empty
+                    v = single[y, qx] if q != 0 else stereo[y, qx]
+                    if np.isfinite(v):
+                        touch[c] += 1
+                        if abs(v - (single[y, x] + slope * g)) <= tol:
+                            cont[c] += 1
+                        break
+
+
+def detached_single(stereo: np.ndarray, single: np.ndarray, only: np.ndarray, max_gap_px: int = 8,
+                    tol_px: float = 2.0, min_touch: int = 10, min_share: float = 0.1, join_share: float = 0.5,
+                    passes: int = 4) -> np.ndarray:
+    """(H, W) bool: the single-view pixels (``only``) of the connected single-view areas that meet the
+    surface beside them on at least ``min_touch`` rows and continue it on fewer than ``min_share`` of them.
+
+    A camera-projector depth rests on fringe orders counted from the matched change-overs; a count that
+    slipped (strays matched fringes off where one camera's image ends) moves a whole area by a fringe,
+    and nothing in the area tells.  What does is its border: an area only one camera sees continues the
+    surface beside it somewhere (the cheek behind the nose, the side of a ball), a slipped one meets it
+    everywhere with a jump.  The surface beside an area is the stereo one and, pass by pass, the areas
+    found to continue it on at least ``join_share`` of their rows (those between are decided against the
+    grown surface, or kept).  ``stereo`` and ``single``: (H, W) disparities, NaN where none; along each row an
+    area's end meets that surface when only empty pixels (at most ``max_gap_px``) lie between, and
+    continues it when the area's end, carried across the gap at its own slope, lands within ``tol_px``."""
+    st_full, sv_full, only_full = np.asarray(stereo), np.asarray(single), np.asarray(only, bool)
+    if st_full.shape != sv_full.shape or only_full.shape != sv_full.shape:
+        raise ValueError(f"stereo, single and only must share one (H, W) shape, got {st_full.shape}, "
+                         f"{sv_full.shape}, {only_full.shape}")
+    out = np.zeros(only_full.shape, bool)
+    box = _faint_box(only_full, int(max_gap_px) + 1)
+    if box is None:
+        return out
+    st = np.array(st_full[box], np.float32)   # a copy: the single-view pixels are blanked in it
+    sv = np.ascontiguousarray(sv_full[box], np.float32)
+    m = only_full[box] & np.isfinite(sv)
+    # the areas are cut apart at disparity steps (a slipped area may touch the right one at a corner)
+    smooth = _no_step_kernel(np.where(m, sv, np.float32(np.nan)), float(tol_px), np.empty(m.shape, np.uint8))
+    n, lab = cv2.connectedComponents(smooth, connectivity=4)
+    lab = np.where(smooth > 0, lab, 0).astype(np.int32)
+    st[m] = np.nan                      # a single-view pixel is the surface only once its area joined it
+    state = np.zeros(n, np.int8)        # per area: 0 pending, 1 joined the surface, 2 dropped
+    state[0] = 1
+    for _ in range(passes):
+        touch = np.zeros(n, np.int64)
+        cont = np.zeros(n, np.int64)
+        _touch_kernel(st, sv, lab, state, int(max_gap_px), float(tol_px), touch, cont)
+        pending = state == 0
+        joins = pending & (touch > 0) & (cont >= join_share * touch)
+        slips = pending & (touch >= min_touch) & (cont < min_share * touch)
+        state[joins] = 1
+        state[slips] = 2
+        if not slips.any() and not (joins.any() and (state == 0).any()):
+            break   # nothing dropped, and nothing left that the grown surface could decide
+    bad = state == 2
+    if not bad.any():
+        return out
+    drop = (lab > 0) & bad[lab]
+    # and the pixels on the steps around a dropped area
+    out[box] = drop | (m & (lab == 0) & (cv2.dilate(drop.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0))
+    return out
+
+
 @numba.njit(cache=True, nogil=True, error_model="numpy")  # prange marks independent rows; serial: cheap, compiles 4x faster
 def _lr_kernel(d_a, d_b, sign, tol, ok):
     h, w = d_a.shape
