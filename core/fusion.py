@@ -279,10 +279,12 @@ def detached_single(stereo: np.ndarray, single: np.ndarray, only: np.ndarray, ma
     and nothing in the area tells.  What does is its border: an area only one camera sees continues the
     surface beside it somewhere (the cheek behind the nose, the side of a ball), a slipped one meets it
     everywhere with a jump.  The surface beside an area is the stereo one and, pass by pass, the areas
-    found to continue it on at least ``join_share`` of their rows (those between are decided against the
-    grown surface, or kept).  ``stereo`` and ``single``: (H, W) disparities, NaN where none; along each row an
-    area's end meets that surface when only empty pixels (at most ``max_gap_px``) lie between, and
-    continues it when the area's end, carried across the gap at its own slope, lands within ``tol_px``."""
+    found to continue it on at least ``join_share`` of the rows where they meet it, those being at least
+    half the rows they span (the others are decided against the grown surface, or kept).
+
+    ``stereo`` and ``single``: (H, W) disparities, NaN where none.  Along each row an area's end meets the
+    surface when only empty pixels (at most ``max_gap_px``) lie between, and continues it when the area's
+    end, carried across the gap at its own slope, lands within ``tol_px``."""
     st_full, sv_full, only_full = np.asarray(stereo), np.asarray(single), np.asarray(only, bool)
     if st_full.shape != sv_full.shape or only_full.shape != sv_full.shape:
         raise ValueError(f"stereo, single and only must share one (H, W) shape, got {st_full.shape}, "
@@ -296,8 +298,9 @@ def detached_single(stereo: np.ndarray, single: np.ndarray, only: np.ndarray, ma
     m = only_full[box] & np.isfinite(sv)
     # the areas are cut apart at disparity steps (a slipped area may touch the right one at a corner)
     smooth = _no_step_kernel(np.where(m, sv, np.float32(np.nan)), float(tol_px), np.empty(m.shape, np.uint8))
-    n, lab = cv2.connectedComponents(smooth, connectivity=4)
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(smooth, connectivity=4)
     lab = np.where(smooth > 0, lab, 0).astype(np.int32)
+    rows = stats[:, cv2.CC_STAT_HEIGHT]
     st[m] = np.nan                      # a single-view pixel is the surface only once its area joined it
     state = np.zeros(n, np.int8)        # per area: 0 pending, 1 joined the surface, 2 dropped
     state[0] = 1
@@ -306,7 +309,9 @@ def detached_single(stereo: np.ndarray, single: np.ndarray, only: np.ndarray, ma
         cont = np.zeros(n, np.int64)
         _touch_kernel(st, sv, lab, state, int(max_gap_px), float(tol_px), touch, cont)
         pending = state == 0
-        joins = pending & (touch > 0) & (cont >= join_share * touch)
+        # an area joins on the evidence of a good share of its rows: one that meets the surface on a few rows
+        # so far (its other side borders an area still pending) waits for the surface to grow
+        joins = pending & (touch > 0) & (cont >= join_share * touch) & (touch >= 0.5 * rows)
         slips = pending & (touch >= min_touch) & (cont < min_share * touch)
         state[joins] = 1
         state[slips] = 2

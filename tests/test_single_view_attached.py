@@ -66,3 +66,39 @@ def test_shapes_must_agree():
     with pytest.raises(ValueError, match="shape"):
         detached_single(stereo[:, :-1], single, only)
     assert not detached_single(stereo, single, np.zeros_like(only)).any()
+
+
+# the random rig of `fringescan bench rigs --seed 29 --count 1` (parallel cameras 255 mm apart, a sphere
+# running off the right image) at 800x600: strays where the right image ends set the fringe orders of
+# the band only the left camera sees, a fringe off (13-14% of the points 4-6 mm off, both seeds)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_band_whose_orders_slipped_where_one_image_ends_is_dropped(tmp_path, seed):
+    from fringescan.reconstruction import ReconstructionOptions, reconstruct_frame
+    from fringescan.session import SessionReader
+    from fringescan.sim import simulate
+    from fringescan.sim.metrics import completeness, score_against_truth, visible_lit_truth_points
+    from fringescan.sim.render import RenderOptions
+    from fringescan.sim.rig import SimRig
+    from fringescan.sim.truth import Truth
+
+    rig = SimRig.default(size=(800, 600), baseline_mm=255.0, toe_in_deg=0.33, subject_distance_mm=601.0,
+                         period_camera_px=4.5, projector_offset_mm=(-0.9, -69.7, 15.0), projector_roll_deg=1.06)
+    simulate("sphere", tmp_path, frames=1, seed=seed, rig=rig,
+             options=RenderOptions(ambient=0.12, read_noise_dn=1.84, exposure=0.51, camera_blur_px=0.24, seed=seed))
+    reader = SessionReader(tmp_path / "session")
+    truth = Truth(tmp_path / "truth")
+    frame = reader.read_frame(0)
+    seen = visible_lit_truth_points(truth, 0)
+    scores, comp = {}, {}
+    for rule in (True, False):
+        res = reconstruct_frame(reader.rig, frame, ReconstructionOptions(single_view_attached=rule),
+                                session_meta=reader.meta)
+        scores[rule], _ = score_against_truth(res.cloud.points, truth, 0)
+        comp[rule] = completeness(res.cloud.points, seen)
+    assert scores[False].frac_over_2mm > 0.05  # a real trap
+    assert scores[True].frac_over_2mm < 0.001
+    assert scores[True].mean < 0.05
+    # what is dropped is the slipped band, not the surface beside it
+    assert comp[True] > comp[False] - 0.002
