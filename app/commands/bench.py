@@ -5,7 +5,7 @@ import argparse
 import importlib
 
 AREAS = ("render", "spatial", "calibration", "live", "spacetime", "rigs")
-DEFAULT_AREAS = AREAS[:5]  # rigs renders a scene per case: asked for by name
+DEFAULT_AREAS = tuple(a for a in AREAS if a != "rigs")  # rigs renders a scene per case: asked for by name
 
 
 def add_parser(p: argparse.ArgumentParser) -> None:
